@@ -1,0 +1,43 @@
+"""From a policy's action (a distribution over regions) to desired idle-vehicle counts."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+
+def sanitize_action(action: jax.Array, mask: jax.Array) -> jax.Array:
+    """A valid distribution over the real regions, whatever the policy produced.
+
+    The one documented rule for invalid actions: non-finite entries (NaN, +-inf) and negative
+    entries count as 0, padded regions get 0, and the rest is renormalised to sum to 1; an
+    action with no positive mass left becomes the uniform distribution over real regions.
+
+    Args:
+      action: (N,) any float array.
+      mask:   (N,) bool, True for real regions.
+    Returns:
+      (N,) float32, non-negative, sums to 1 over ``mask``.
+    """
+    a = jnp.asarray(action, jnp.float32)
+    a = jnp.where(jnp.isfinite(a) & (a > 0) & mask, a, 0.0)
+    total = a.sum()
+    uniform = mask / jnp.maximum(mask.sum(), 1)
+    return jnp.where(total > 0, a / jnp.where(total > 0, total, 1.0), uniform)
+
+
+def is_valid_action(action: jax.Array, mask: jax.Array, atol: float = 1e-4) -> jax.Array:
+    """True when ``action`` already is a distribution over the real regions (no sanitising)."""
+    a = jnp.asarray(action, jnp.float32)
+    ok = jnp.all(jnp.isfinite(a)) & jnp.all(a >= 0) & jnp.all(jnp.where(mask, True, a == 0))
+    return ok & (jnp.abs(a.sum() - 1.0) <= atol)
+
+
+def desired_counts(action: jax.Array, idle: jax.Array, mask: jax.Array) -> jax.Array:
+    """``floor(a_i * sum_k idle_k)`` (paper; so ``sum(desired) <= sum(idle)``), int32 (N,)."""
+    a = sanitize_action(action, mask)
+    total = idle.sum()
+    desired = jnp.floor(a * total.astype(jnp.float32)).astype(jnp.int32)
+    # float rounding can push the sum one over: take the excess from the largest entries
+    excess = jnp.maximum(desired.sum() - total, 0)
+    return desired - (jnp.arange(idle.shape[0]) == jnp.argmax(desired)) * excess
