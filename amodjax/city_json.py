@@ -113,6 +113,11 @@ def city_arrays(
         rate[step, o, d] += v * demand_ratio
         price_sum[step, o, d] += p * v * demand_ratio
         time_sum[step, o, d] += tt * v * demand_ratio / json_tstep
+    if rate[:steps].sum() <= 0:
+        raise ScenarioError(
+            f"{source}: no demand between minute {start} and {start + steps * json_tstep} "
+            f"(json_hr {json_hr}, json_tstep {json_tstep}, T {steps})"
+        )
     has = rate > 0
     price = np.where(has, price_sum / np.where(has, rate, 1.0), 0.0)
     mean_time = np.where(has, time_sum / np.where(has, rate, 1.0), 0.0)
@@ -150,11 +155,6 @@ def city_arrays(
     per_region = int(acc / n)
     if per_region < 1:
         raise ScenarioError(f"{source}: fleet of {acc} vehicles gives 0 per region for {n} regions")
-    if rate[:steps].sum() <= 0:
-        raise ScenarioError(
-            f"{source}: no demand between minute {start} and {start + steps * json_tstep} "
-            f"(json_hr {json_hr}, json_tstep {json_tstep}, T {steps})"
-        )
 
     if "topology_graph" in data:
         edges = []

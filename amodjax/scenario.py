@@ -105,9 +105,16 @@ def edges_adjacency(n: int, edges: Sequence[tuple[int, int]]) -> np.ndarray:
     return a
 
 
-def _rank_desc(weight: np.ndarray) -> np.ndarray:
-    """Per (t, origin): destination indices by descending weight, ties by index (stable)."""
-    return np.argsort(-weight, axis=-1, kind="stable").astype(np.int32)
+def _rank_desc(weight: np.ndarray, tie_break: np.ndarray) -> np.ndarray:
+    """Per (t, origin): destinations by descending ``weight``, ties by descending
+    ``tie_break``, then by index.  (H, N, N) int32.
+
+    Ties in price are broken towards the higher-profit (shorter) trip: the matching LP is
+    indifferent, and this is the vertex HiGHS returns on the reference's golden episodes.
+    """
+    n = weight.shape[-1]
+    index = np.broadcast_to(np.arange(n), weight.shape)
+    return np.lexsort((index, -tie_break, -weight), axis=-1).astype(np.int32)
 
 
 def make_scenario(
@@ -155,8 +162,9 @@ def make_scenario(
         raise ScenarioError(f"{source}: negative demand rate at (t, i, j) = {tuple(np.argwhere(rate < 0)[0])}")
     if (price < 0).any():
         raise ScenarioError(f"{source}: negative price at (t, i, j) = {tuple(np.argwhere(price < 0)[0])}")
-    if ((rate > 0) & (trip_time < 1)).any():
-        raise ScenarioError(f"{source}: trip time < 1 step where demand > 0 at {tuple(np.argwhere((rate > 0) & (trip_time < 1))[0])}")
+    short = (rate > 0) & (trip_time < 1)
+    if short.any():
+        raise ScenarioError(f"{source}: trip time < 1 step where demand > 0 at {tuple(np.argwhere(short)[0])}")
     mask = np.ones(n, bool) if node_mask is None else np.asarray(node_mask, bool)
     off_diag = ~np.eye(n, dtype=bool) & mask[:, None] & mask[None, :]
     if (reb[off_diag] < 1).any():
@@ -176,7 +184,7 @@ def make_scenario(
     cost = float(cost_per_step)
     reachable = off_diag | np.eye(n, dtype=bool)
     queue_length = 1 + int(max(trip_time.max(), reb[reachable].max()))
-    f32 = jnp.float32
+    f32 = float  # the default float dtype: float32, or float64 under jax.enable_x64
     return Scenario(
         demand_rate=jnp.asarray(rate, f32),
         price=jnp.asarray(price, f32),
@@ -187,8 +195,8 @@ def make_scenario(
         adjacency=jnp.asarray(adjacency, f32),
         node_mask=jnp.asarray(mask),
         coords=jnp.asarray(coords, f32),
-        price_rank=jnp.asarray(_rank_desc(price)),
-        profit_rank=jnp.asarray(_rank_desc(price - cost * trip_time)),
+        price_rank=jnp.asarray(_rank_desc(price, price - cost * trip_time)),
+        profit_rank=jnp.asarray(_rank_desc(price - cost * trip_time, price)),
         expected_revenue=jnp.asarray((rate * price).sum(-1), f32),
         steps=int(steps),
         queue_length=queue_length,
