@@ -1,0 +1,59 @@
+"""Evaluate a policy over many episodes: one compiled, vmapped batch function, reused."""
+
+from __future__ import annotations
+
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from amodjax.env import AMoDEnv
+from amodjax.policies import Policy
+from amodjax.rollout import batch_rollout, episode_totals
+from amodjax.scenario import Scenario
+
+KPIS = ("reward", "served_demand", "requests", "revenue", "trip_cost", "rebalancing_cost",
+        "rebalancing_vehicles", "matching_reward")
+
+
+def episode_keys(seed: int, episodes: int) -> jax.Array:
+    """Key of episode ``i`` = ``fold_in(key(seed), i)``: independent of the batch size."""
+    base = jax.random.key(seed)
+    return jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.arange(episodes))
+
+
+def evaluate_policy(
+    env: AMoDEnv, policy: Policy, scenario: Scenario, episodes: int, batch: int, seed: int
+) -> dict:
+    """Run ``episodes`` episodes in vmapped batches of ``batch``; per-episode totals and timing.
+
+    The last batch is padded to full size so one compiled function serves every batch.
+    ``compile_s`` is the first call's extra time; ``wall_s`` excludes it.
+    """
+    if episodes < 1 or batch < 1:
+        raise ValueError(f"episodes and batch must be >= 1, got {episodes} and {batch}")
+    batch = min(batch, episodes)
+    keys = episode_keys(seed, episodes)
+    n_batches = -(-episodes // batch)
+    keys = jnp.concatenate([keys, jnp.repeat(keys[-1:], n_batches * batch - episodes, axis=0)])
+    run = jax.jit(lambda k: episode_totals(batch_rollout(env, policy, k, scenario)))
+
+    t0 = time.perf_counter()
+    compiled = run.lower(keys[:batch]).compile()
+    compile_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    parts = [jax.block_until_ready(compiled(keys[b * batch : (b + 1) * batch])) for b in range(n_batches)]
+    wall_s = time.perf_counter() - t0
+    per_episode = {k: np.concatenate([np.asarray(p[k]) for p in parts])[:episodes] for k in KPIS}
+    return {
+        "per_episode": per_episode,
+        "compile_s": compile_s,
+        "wall_s": wall_s,
+        "episodes_per_s": episodes / wall_s,
+    }
+
+
+def summarize(per_episode: dict[str, np.ndarray]) -> dict[str, dict[str, float]]:
+    """Mean and std (over episodes) of every KPI."""
+    return {k: {"mean": float(np.mean(v)), "std": float(np.std(v))} for k, v in per_episode.items()}
