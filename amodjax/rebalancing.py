@@ -263,10 +263,8 @@ def _augment(x, spare, deficit, cost, rounds):
         done = done | start
         col = prev
     delta = jnp.where(ok & done, delta, 0)
-    one_r = jax.nn.one_hot(jnp.stack(rows), n, dtype=jnp.int32)
-    one_c = jax.nn.one_hot(jnp.stack(cols), n, dtype=jnp.int32)
-    step = jnp.einsum("l,li,lj->ij", jnp.stack(signs) * delta, one_r, one_c)
-    new_x = x + step
+    # scatter-add is ~2x faster than a one-hot einsum on XLA CPU here
+    new_x = x.at[jnp.stack(rows), jnp.stack(cols)].add(jnp.stack(signs) * delta)
     delta = jnp.where(jnp.all(new_x >= 0), delta, 0)  # never apply a corrupt path
     x = jnp.where(delta > 0, new_x, x)
     idx = jnp.arange(n)

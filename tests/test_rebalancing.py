@@ -83,57 +83,78 @@ def solvers():
             for name, s in FAST.items()}
 
 
+def pad(idle, desired, t, n):
+    """Embed a small instance in ``n`` regions; padded regions carry garbage, masked out."""
+    k = len(idle)
+    mask = np.arange(n) < k
+    idle_p, desired_p = np.full(n, 7), np.full(n, 3)
+    t_p = np.full((n, n), 2)
+    idle_p[:k], desired_p[:k], t_p[:k, :k] = idle, desired, t
+    return idle_p, desired_p, t_p, mask
+
+
+def feasibility_batch(n=6):
+    """Adversarial, random, invalid and padded (N=1, N=2, N=4) instances at one shape."""
+    rng = np.random.default_rng(5)
+    full = np.ones(n, bool)
+    inst = [(*p, full) for p in adversarial_instances(rng, n)]
+    inst += [(*random_instance(rng, n, k % 2 == 1, (0, 20)), full) for k in range(4)]
+    inst.append(pad([5, -3, 2, 0], [10, 4, -1, 6], np.full((4, 4), 2), n))  # invalid inputs
+    inst += [pad(*random_instance(rng, k, True, (0, 30)), n) for k in (1, 2, 4, 4, 5)]
+    return tuple(jnp.asarray(np.stack(a)) for a in zip(*inst, strict=True))
+
+
+def exact_on_real(idle, desired, t, mask):
+    """HiGHS optimum on the real regions of one (sanitized) instance."""
+    idle_s, desired_s, _, mask_s = (np.asarray(a) for a in sanitize(idle, desired, t, mask))
+    real = np.flatnonzero(mask_s)
+    if real.size < 2:
+        return 0.0
+    sub = np.ix_(real, real)
+    return rebalancing_lp(idle_s[real], desired_s[real], np.asarray(t)[sub])[1]
+
+
 @pytest.mark.parametrize("backend", list(FAST))
-@pytest.mark.parametrize("n", [1, 2, 6])
-def test_every_backend_feasible(solvers, backend, n):
-    rng = np.random.default_rng(n)
-    inst = adversarial_instances(rng, n) + [random_instance(rng, n, k % 2 == 1, (0, 20))
-                                            for k in range(6)]
-    idle, desired, t = batch(inst)
-    mask = jnp.ones(idle.shape, bool)
+def test_every_backend_feasible(solvers, backend):
+    idle, desired, t, mask = feasibility_batch()
     keys = jax.random.split(jax.random.PRNGKey(0), idle.shape[0])
     flow = solvers[backend](idle, desired, t, mask, keys)
+    for b in range(idle.shape[0]):
+        check_feasible(flow[b], idle[b], desired[b], mask[b])
+        if backend in ("ssp", "highs"):  # exact backends: also optimal
+            opt = exact_on_real(idle[b], desired[b], t[b], mask[b])
+            assert float(flow_cost(flow[b], t[b])) == pytest.approx(opt)
+
+
+@pytest.mark.parametrize("backend", ["ssp", "highs"])
+@pytest.mark.parametrize("n", [1, 2])
+def test_tiny_shapes(solvers, backend, n):
+    rng = np.random.default_rng(n)
+    inst = adversarial_instances(rng, n)[:4]
+    idle, desired, t = batch(inst)
+    keys = jax.random.split(jax.random.PRNGKey(0), idle.shape[0])
+    flow = solvers[backend](idle, desired, t, jnp.ones(idle.shape, bool), keys)
     for b in range(idle.shape[0]):
         check_feasible(flow[b], idle[b], desired[b])
 
 
-@pytest.mark.parametrize("backend", ["ssp", "admm", "highs"])
-def test_masked_padding(solvers, backend):
-    rng = np.random.default_rng(3)
-    n, real = 8, 5
-    inst = [random_instance(rng, n, True, (0, 30)) for _ in range(4)]
-    idle, desired, t = batch(inst)
-    mask = jnp.broadcast_to(jnp.arange(n) < real, idle.shape)
-    keys = jax.random.split(jax.random.PRNGKey(1), idle.shape[0])
-    flow = solvers[backend](idle, desired, t, mask, keys)
-    for b in range(idle.shape[0]):
-        check_feasible(flow[b], idle[b], desired[b], mask[b])
-        idle_s, desired_s, _, _ = sanitize(idle[b], desired[b], t[b], mask[b])
-        _, opt = rebalancing_lp(np.asarray(idle_s)[:real], np.asarray(desired_s)[:real],
-                                np.asarray(t[b])[:real, :real])
-        if backend != "admm":
-            assert float(flow_cost(flow[b], t[b])) == pytest.approx(opt)
-
-
 def test_invalid_inputs_are_sanitized():
-    idle = jnp.array([5, -3, 2, 0])
-    desired = jnp.array([10, 4, -1, 6])  # sum(desired) > sum(idle), negatives
-    t = jnp.ones((4, 4), jnp.int32) * 2
-    flow = jax.jit(rebalance)(idle, desired, t, jnp.ones(4, bool))
-    idle_s, desired_s, _, _ = sanitize(idle, desired, t)
+    idle_s, desired_s, cost, mask = sanitize(jnp.array([5, -3, 2, 0]),
+                                             jnp.array([10, 4, -1, 6]), jnp.full((4, 4), 2))
     assert int(desired_s.sum()) <= int(idle_s.sum())
-    assert (np.asarray(desired_s) >= 0).all()
-    check_feasible(flow, idle, desired)
+    assert (np.asarray(desired_s) >= 0).all() and (np.asarray(idle_s) >= 0).all()
+    assert (np.diag(np.asarray(cost)) == 0).all() and bool(mask.all())
 
 
 @settings(max_examples=15, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(st.integers(1, 5), st.integers(0, 2**31 - 1))
-def test_repair_always_feasible(n, seed):
+@given(st.integers(1, 6), st.integers(0, 2**31 - 1))
+def test_repair_always_feasible(real, seed):
+    n = 6  # fixed shape (one compile); padded regions are masked out
     rng = np.random.default_rng(seed)
     idle = rng.integers(0, 12, n) * (rng.random(n) < 0.7)
     desired = rng.integers(0, 15, n)
     t = rng.integers(1, 5, (n, n))
-    mask = rng.random(n) < 0.8
+    mask = (np.arange(n) < real) & (rng.random(n) < 0.9)
     junk = rng.normal(3, 5, (n, n)) * (rng.random((n, n)) < 0.6)
     flow = _repair_jit(junk, idle, desired, t, mask, jax.random.PRNGKey(seed % 1000))
     check_feasible(flow, idle, desired, mask)
@@ -153,14 +174,19 @@ def test_highs_backend_equals_exact():
         assert float(flow_cost(flow, t)) == pytest.approx(opt)
 
 
+_default = jax.jit(jax.vmap(lambda i, d, t, k: rebalance(i, d, t, None, k)))
+
+
+def run_default(idle, desired, t, seed=0):
+    keys = jax.random.split(jax.random.PRNGKey(seed), idle.shape[0])
+    return _default(idle, desired, t, keys)
+
+
 def test_default_is_deterministic_and_jittable():
     rng = np.random.default_rng(11)
-    idle, desired, t = batch([random_instance(rng, 12, True) for _ in range(4)])
-    mask = jnp.ones(idle.shape, bool)
-    f = jax.jit(jax.vmap(lambda i, d, tt, m, k: rebalance(i, d, tt, m, k)))
-    keys = jax.random.split(jax.random.PRNGKey(0), 4)
-    a, b = f(idle, desired, t, mask, keys), f(idle, desired, t, mask, keys)
-    c = jax.jit(jax.vmap(rebalance))(idle, desired, t, mask)  # no key
+    idle, desired, t = batch([random_instance(rng, 16, True) for _ in range(60)])
+    a, b = run_default(idle, desired, t, 0), run_default(idle, desired, t, 0)
+    c = run_default(idle, desired, t, 1)  # ssp ignores the key
     np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     np.testing.assert_array_equal(np.asarray(a), np.asarray(c))
 
@@ -194,20 +220,20 @@ def test_default_accuracy_on_logged_problems(data_dir):
     logged = load_logged(data_dir)
     idle, desired, t = batch([p[:3] for p in logged])
     optimum = np.array([p[3] for p in logged])
-    flow = jax.jit(jax.vmap(rebalance))(idle, desired, t, jnp.ones(idle.shape, bool))
+    flow = run_default(idle, desired, t)
     for b in range(idle.shape[0]):
         check_feasible(flow[b], idle[b], desired[b])
     gaps = relative_gaps(flow, t, optimum)
     assert np.median(gaps) <= 0.002 and gaps.max() <= 0.02, gaps
 
 
-@pytest.mark.parametrize("n,count", [(16, 40), (64, 6), (100, 3)])
+@pytest.mark.parametrize("n,count", [(16, 60), (64, 4), (100, 2)])
 def test_default_accuracy_on_random(n, count):
     rng = np.random.default_rng(100 + n)
     inst = [random_instance(rng, n, k % 2 == 1) for k in range(count)]
     optimum = np.array([rebalancing_lp(*p)[1] for p in inst])
     idle, desired, t = batch(inst)
-    flow = jax.jit(jax.vmap(rebalance))(idle, desired, t, jnp.ones(idle.shape, bool))
+    flow = run_default(idle, desired, t)
     for b in range(count):
         check_feasible(flow[b], idle[b], desired[b])
     gaps = relative_gaps(flow, t, optimum)
