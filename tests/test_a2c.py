@@ -1,0 +1,133 @@
+"""A2C: the reference's losses, a learning step, determinism, resume, checkpoints."""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import train
+from amodjax import checkpoint
+from amodjax.a2c import A2CConfig, grid_shape, make_train, standardized_returns
+from amodjax.env import AMoDEnv
+from amodjax.synthetic import grid_city
+
+CITY = grid_city(2, 2, steps=4, vehicles_per_region=5, seed=0)
+TINY = A2CConfig(episodes=8, batch=2, updates_per_call=2)
+
+
+def test_standardized_returns_match_the_reference_formula():
+    rewards = jnp.array([3.0, -1.0, 2.0, 5.0])
+    gamma = 0.97
+    returns = np.zeros(4)
+    acc = 0.0
+    for t in reversed(range(4)):
+        acc = float(rewards[t]) + gamma * acc
+        returns[t] = acc
+    expected = (returns - returns.mean()) / (returns.std(ddof=1) + np.finfo(np.float32).eps)
+    np.testing.assert_allclose(np.asarray(standardized_returns(rewards, gamma)), expected, rtol=1e-5)
+
+
+@pytest.mark.parametrize("network", ["gcn", "mlp", "cnn"])
+def test_one_update_decreases_the_loss_on_a_fixed_batch(network):
+    agent, init, _ = make_train(A2CConfig(network=network, batch=4, episodes=4, actor_lr=1e-4, critic_lr=1e-3),
+                                AMoDEnv(), CITY)
+    ts = init(jax.random.key(0))
+    keys = jax.random.split(jax.random.key(1), 4)
+    obs, actions, rewards, _ = jax.vmap(lambda k: agent.collect(ts.params["actor"], k))(keys)
+
+    def loss(params):
+        a, c = jax.vmap(lambda o, act, r: agent.losses(params, o, act, r))(obs, actions, rewards)
+        return float(a.mean()), float(c.mean())
+
+    before = loss(ts.params)
+    grads = jax.grad(lambda p: sum(x.mean() for x in jax.vmap(
+        lambda o, act, r: agent.losses(p, o, act, r))(obs, actions, rewards)))(ts.params)
+    params = {}
+    for part, opt in (("actor", agent.actor_opt), ("critic", agent.critic_opt)):
+        upd, _ = opt.update(grads[part], opt.init(ts.params[part]), ts.params[part])
+        params[part] = jax.tree.map(lambda p, u: p + u, ts.params[part], upd)
+    # the actor loss is judged with the old critic: its advantages are constants of the update
+    actor_after = loss({"actor": params["actor"], "critic": ts.params["critic"]})[0]
+    critic_after = loss(params)[1]
+    assert actor_after < before[0] and critic_after < before[1]
+
+
+def test_tiny_training_run_is_deterministic():
+    def run():
+        _, init, chunk = make_train(TINY, AMoDEnv(), CITY)
+        ts, metrics = chunk(init(jax.random.key(3)))
+        return ts, metrics
+
+    (a, ma), (b, mb) = run(), run()
+    for x, y in zip(jax.tree.leaves(a.params), jax.tree.leaves(b.params), strict=True):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    np.testing.assert_array_equal(np.asarray(ma["reward"]), np.asarray(mb["reward"]))
+
+
+def _train(tmp_path, name, *extra):
+    out = tmp_path / name
+    rc = train.main(["--scenario", "grid2x2", "--steps", "4", "--episodes", "8", "--batch", "2",
+                     "--updates-per-call", "2", "--seed", "5", "--eval-episodes", "2", "--no-progress",
+                     "--out", str(out), *extra])
+    assert rc == 0
+    return out
+
+
+def _log(out):
+    with (out / "log.csv").open() as f:
+        return [{k: v for k, v in row.items() if k != "wall_s"} for row in csv.DictReader(f)]
+
+
+def test_resume_after_an_interruption_reproduces_the_uninterrupted_run(tmp_path):
+    full = _train(tmp_path, "full")
+    part = _train(tmp_path, "part", "--max-updates", "2")
+    assert not (part / "summary.json").exists() and len(_log(part)) == 2
+    _train(tmp_path, "part", "--resume")
+    assert _log(part) == _log(full)
+    target = make_train(TINY, AMoDEnv(), CITY)[1](jax.random.key(0))
+    a, _ = checkpoint.load(full / checkpoint.LAST, target)
+    b, _ = checkpoint.load(part / checkpoint.LAST, target)
+    for x, y in zip(jax.tree.leaves((a.params, a.opt_state, a.update)),
+                    jax.tree.leaves((b.params, b.opt_state, b.update)), strict=True):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    summary = json.loads((full / "summary.json").read_text())
+    assert summary["episodes"] == 8 and {"policy", "ed"} <= summary["final_eval"].keys()
+
+
+def test_resume_refuses_a_different_configuration(tmp_path):
+    _train(tmp_path, "run", "--max-updates", "2")
+    out = tmp_path / "run"
+    rc = train.main(["--scenario", "grid2x2", "--steps", "4", "--episodes", "8", "--batch", "4",
+                     "--seed", "5", "--no-progress", "--out", str(out), "--resume"])
+    assert rc == 2
+
+
+def test_checkpoint_round_trip_gives_identical_actions(tmp_path):
+    agent, init, chunk = make_train(TINY, AMoDEnv(), CITY)
+    ts, _ = chunk(init(jax.random.key(1)))
+    checkpoint.save(tmp_path / "c.msgpack", ts, {"a2c": TINY.to_dict()})
+    restored, meta = checkpoint.load(tmp_path / "c.msgpack", init(jax.random.key(9)))
+    assert meta["a2c"] == TINY.to_dict()
+    obs, state = AMoDEnv().reset(jax.random.key(2), CITY)
+    for mode in ("mean", "sample"):
+        a = agent.policy(ts.params["actor"], mode)(jax.random.key(4), obs, state, CITY)
+        b = agent.policy(restored.params["actor"], mode)(jax.random.key(4), obs, state, CITY)
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert int(restored.update) == int(ts.update)
+
+
+def test_faithful_mode_is_the_papers_setting():
+    args = train.parse_args(["--faithful"])
+    cfg = train.a2c_config(args)
+    assert (cfg.batch, cfg.actor_lr, cfg.critic_lr, cfg.episodes, cfg.gamma) == (1, 1e-3, 1e-3, 16_000, 0.97)
+    cfg = train.a2c_config(train.parse_args(["--faithful", "--episodes", "100"]))
+    assert cfg.episodes == 100 and cfg.batch == 1
+
+
+def test_grid_shape_is_read_from_coordinates():
+    assert grid_shape(grid_city(3, 4, steps=2)) == (3, 4)
