@@ -14,10 +14,13 @@ Backends (``RebalancingSolver.backend``):
 
 * ``"ssp"`` (default): exact successive shortest paths on that transportation problem.
   Start from ``x_ii = min(idle_i, desired_i)`` (optimal for its flow value, zero
-  potentials), then ``iterations`` augmentations (default ``N + N // 2``), each along a shortest residual path from
-  a region with spare vehicles to a region with a deficit, found by ``rounds`` dense
-  Bellman-Ford rounds (row -> column -> row).  Integral, no rounding; any deficit left
-  when the fixed budget runs out is filled by :func:`repair`.  Deterministic.
+  potentials), then ``iterations`` augmentations (default ``N + N // 2``), each along a
+  shortest residual path from a region with spare vehicles to the nearest region with a
+  deficit, found by ``rounds`` dense Bellman-Ford rounds (row -> column -> row) and
+  applied with a scatter-add.  Integral, no rounding; any deficit left when the fixed
+  budget runs out is filled by :func:`repair`.  Deterministic.  Cost grows like
+  ``N^3 rounds`` per instance, so it is fast for city-sized ``N`` (~40-65 us/instance at
+  N=16 in a vmapped batch of 1024 on 2 shared CPU cores) and slow beyond ``N ~ 100``.
 * ``"admm"``: an OSQP-style matrix-free ADMM on the LP relaxation (closed-form solve of
   the structured linear system), fixed iterations, optional warm start through
   :func:`admm_relaxation`; then floor, tie-break noise and :func:`repair`.
