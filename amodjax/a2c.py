@@ -210,3 +210,19 @@ def make_train(config: A2CConfig, env: AMoDEnv, scenario: Scenario):
         return jax.lax.scan(lambda s, _: agent.update(s), ts, None, length=n)
 
     return agent, agent.init, train_chunk
+
+
+def policy_from_checkpoint(path, env: AMoDEnv, scenario: Scenario, mode: str = "mean"):
+    """The trained policy stored at ``path`` (a checkpoint file or a run directory).
+
+    The networks are rebuilt from the checkpoint's own configuration for ``scenario``: a GCN
+    policy runs on any city (transfer); MLP and CNN policies need the same number of regions.
+    """
+    from amodjax import checkpoint
+
+    file = checkpoint.resolve(path)
+    meta = checkpoint.load_meta(file)
+    config = A2CConfig(**meta["a2c"])
+    agent = A2C(config, env, scenario)
+    state, _ = checkpoint.load(file, agent.init(jax.random.key(0)))
+    return agent.policy(state.params["actor"], mode), meta

@@ -10,6 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+import evaluate
 import train
 from amodjax import checkpoint
 from amodjax.a2c import A2CConfig, grid_shape, make_train, standardized_returns
@@ -131,3 +132,13 @@ def test_faithful_mode_is_the_papers_setting():
 
 def test_grid_shape_is_read_from_coordinates():
     assert grid_shape(grid_city(3, 4, steps=2)) == (3, 4)
+
+
+def test_evaluate_loads_the_trained_checkpoint(tmp_path):
+    run = _train(tmp_path, "run", "--eval-seed", "77")
+    out = tmp_path / "eval.json"
+    assert evaluate.main(["--scenario", "grid2x2", "--steps", "4", "--policy", f"checkpoint:{run}",
+                          "--episodes", "2", "--batch", "2", "--seed", "77", "--out", str(out)]) == 0
+    summary = json.loads((run / "summary.json").read_text())
+    result = json.loads(out.read_text())
+    assert result["reward"]["mean"] == pytest.approx(summary["final_eval"]["policy"]["reward"]["mean"], rel=1e-6)
