@@ -40,23 +40,22 @@ def matching_lp(requests: np.ndarray, weight: np.ndarray, idle: np.ndarray) -> t
     return served, float(-res.fun)
 
 
-def rebalancing_lp(idle: np.ndarray, desired: np.ndarray, travel_time: np.ndarray,
-                   integral: bool = True) -> tuple[np.ndarray, float]:
-    """Rebalancing LP (paper Eq. 3), solved exactly.
+def rebalancing_lp(idle: np.ndarray, desired: np.ndarray, travel_time: np.ndarray) -> tuple[np.ndarray, float]:
+    """Rebalancing LP (paper Eq. 3), solved exactly, with an integral optimal flow.
 
     min sum_{i != j} t_ij y_ij  s.t.  idle_i + sum_j (y_ji - y_ij) >= desired_i,
                                       sum_j y_ij <= idle_i,  y >= 0.
 
-    The constraint matrix is totally unimodular, so the LP optimum is integral; with
-    ``integral=True`` HiGHS is asked for an integer solution (a MIP that solves at the root)
-    so that ties never return a fractional vertex.
+    The constraint matrix is totally unimodular, so every vertex is integral: the dual simplex
+    (a vertex solution) is used, and in the unexpected case of a fractional answer the problem
+    is re-solved as an integer program.
 
     Args:
       idle:        (N,) idle vehicles after matching.
       desired:     (N,) desired idle vehicles, ``sum(desired) <= sum(idle)``.
       travel_time: (N, N) rebalancing times (diagonal ignored).
     Returns:
-      (flow (N, N) with zero diagonal, objective sum t_ij y_ij).
+      (flow (N, N) integral with zero diagonal, objective sum t_ij y_ij).
     """
     idle = np.asarray(idle, np.float64)
     desired = np.asarray(desired, np.float64)
@@ -70,10 +69,11 @@ def rebalancing_lp(idle: np.ndarray, desired: np.ndarray, travel_time: np.ndarra
     a_ub = sp.vstack([out - inn, out]).tocsr()
     b_ub = np.concatenate([idle - desired, idle])
     c = np.asarray(travel_time, np.float64)[ii, jj]
-    res = linprog(c, A_ub=a_ub, b_ub=b_ub, bounds=(0, None), method="highs",
-                  integrality=np.ones(e) if integral else None)
+    res = linprog(c, A_ub=a_ub, b_ub=b_ub, bounds=(0, None), method="highs-ds")
+    if res.status == 0 and np.abs(res.x - np.round(res.x)).max(initial=0) > 1e-6:
+        res = linprog(c, A_ub=a_ub, b_ub=b_ub, bounds=(0, None), method="highs", integrality=np.ones(e))
     if res.status != 0:
         raise RuntimeError(f"HiGHS failed on the rebalancing LP: {res.message}")
     flow = np.zeros((n, n))
-    flow[ii, jj] = np.round(res.x) if integral else res.x
+    flow[ii, jj] = np.round(res.x)
     return flow, float(c @ flow[ii, jj])

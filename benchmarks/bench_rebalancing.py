@@ -52,7 +52,7 @@ def skip_reason(name, n, batch, quick):
     if name.startswith("boxosqp") and (n > 16 or batch > 1):
         return "boxosqp ~0.15-0.3 s/instance"
     if name.startswith("highs") and n >= 400:
-        return "HiGHS MIP at N=400 too slow"
+        return "HiGHS at N=400 too slow"
     if name.startswith("highs") and batch > 1:
         return "host callback runs sequentially: per-instance time = batch 1"
     if name.startswith(("admm", "ssp")) and n >= 400:
