@@ -39,9 +39,12 @@ def add_scenario_args(parser: argparse.ArgumentParser) -> None:
                    help="do not clip the per-step matching reward at 0 (the reference clips)")
 
 
-def scenario_from_args(args: argparse.Namespace) -> Scenario:
-    """Build the scenario the options name (raises ScenarioError with a clear message)."""
-    name = args.scenario
+def scenario_from_args(args: argparse.Namespace, name: str | None = None) -> Scenario:
+    """Build the scenario ``name`` (default ``args.scenario``) with the options' knobs.
+
+    Raises ScenarioError with a clear message for an unknown or malformed scenario.
+    """
+    name = args.scenario if name is None else name
     if m := GRID.match(name):
         overrides = {"steps": args.steps} if args.steps else {}
         if args.beta is not None:
