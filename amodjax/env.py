@@ -110,14 +110,24 @@ def dispatch(in_transit: jax.Array, flow: jax.Array, travel_time: jax.Array, del
 def matching_step(state: EnvState, requests: jax.Array, scenario: Scenario, config: EnvConfig) -> EnvState:
     """Sub-step 1: match ``requests`` (N, N) of step ``state.t`` to idle vehicles."""
     t = state.t
+    if config.matching_objective == "price":
+        weight, rank = scenario.price[t], scenario.price_rank[t]
+    else:
+        weight, rank = scenario.price[t] - scenario.cost_per_step * scenario.trip_time[t], scenario.profit_rank[t]
+    served = match(state.idle, requests.astype(jnp.int32), weight, rank)
+    return apply_matching(state, served, requests, scenario, config)
+
+
+def apply_matching(state: EnvState, served: jax.Array, requests: jax.Array, scenario: Scenario,
+                   config: EnvConfig) -> EnvState:
+    """Dispatch a given feasible matching ``served`` (N, N) of ``requests`` (N, N) at step t.
+
+    Used by :func:`matching_step` and by planners that decide the matching themselves (MPC).
+    """
+    t = state.t
     price = scenario.price[t]
     trip_time = scenario.trip_time[t]
     trip_cost = scenario.cost_per_step * trip_time
-    if config.matching_objective == "price":
-        weight, rank = price, scenario.price_rank[t]
-    else:
-        weight, rank = price - trip_cost, scenario.profit_rank[t]
-    served = match(state.idle, requests.astype(jnp.int32), weight, rank)
     per_origin = served.sum(1, dtype=jnp.int32)
     return state.replace(
         idle=state.idle - per_origin,
@@ -200,24 +210,34 @@ class AMoDEnv:
         ``key`` only breaks ties inside the rebalancing solver; demand comes from the state.
         ``info`` holds the KPIs of step t (served demand, revenue, costs, reward, requests).
         """
+        obs, state, reward, done, info, _ = self.step_with_flow(key, state, action, scenario)
+        return obs, state, reward, done, info
+
+    def step_with_flow(self, key: jax.Array, state: EnvState, action: jax.Array, scenario: Scenario):
+        """:meth:`step` that also returns the rebalancing flow (N, N) it applied."""
         config = self.config
-        pax_reward = matching_reward(state, config)
+        state_after_matching = state
         state, flow = rebalancing_step(key, state, action, scenario, config)
-        rebalancing_cost = scenario.cost_per_step * (flow * scenario.rebalancing_time).sum()
-        info = {
-            "served_demand": state.served_demand,
-            "requests": state.requests,
-            "revenue": state.revenue,
-            "trip_cost": state.trip_cost,
-            "rebalancing_cost": rebalancing_cost,
-            "rebalancing_vehicles": flow.sum(),
-            "matching_reward": pax_reward,
-            "action_sanitised": ~is_valid_action(action, scenario.node_mask),
-        }
-        reward = pax_reward - rebalancing_cost
-        info["reward"] = reward
+        info = step_info(state_after_matching, flow, scenario, config)
+        info["action_sanitised"] = ~is_valid_action(action, scenario.node_mask)
         state = arrival_step(state)
         done = state.t >= scenario.steps
         requests = requests_at(state.demand_key, scenario.demand_rate, state.t, scenario.poisson_terms)
         state = matching_step(state, requests, scenario, config)
-        return observe(state, scenario, config), state, reward, done, info
+        return observe(state, scenario, config), state, info["reward"], done, info, flow
+
+
+def step_info(state: EnvState, flow: jax.Array, scenario: Scenario, config: EnvConfig) -> dict[str, jax.Array]:
+    """KPIs of step t from the state after its matching and its rebalancing ``flow`` (N, N)."""
+    pax_reward = matching_reward(state, config)
+    rebalancing_cost = scenario.cost_per_step * (flow * scenario.rebalancing_time).sum()
+    return {
+        "served_demand": state.served_demand,
+        "requests": state.requests,
+        "revenue": state.revenue,
+        "trip_cost": state.trip_cost,
+        "rebalancing_cost": rebalancing_cost,
+        "rebalancing_vehicles": flow.sum(),
+        "matching_reward": pax_reward,
+        "reward": pax_reward - rebalancing_cost,
+    }

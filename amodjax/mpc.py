@@ -41,7 +41,14 @@ import scipy.sparse as sp
 from scipy.optimize import linprog
 
 from amodjax.demand import episode_requests
-from amodjax.env import EnvConfig, EnvState, apply_rebalancing, arrival_step, dispatch, initial_state, matching_reward
+from amodjax.env import (
+    EnvConfig,
+    apply_matching,
+    apply_rebalancing,
+    arrival_step,
+    initial_state,
+    step_info,
+)
 from amodjax.scenario import Scenario, to_numpy
 
 INTEGRALITY_TOL = 1e-6
@@ -222,36 +229,10 @@ def integral_rebalancing(
 # --------------------------------------------------------------- simulator with decisions
 
 
-def matching_step_given(
-    state: EnvState, served: jax.Array, requests: jax.Array, scenario: Scenario, config: EnvConfig
-) -> EnvState:
-    """:func:`amodjax.env.matching_step` with a given feasible ``served`` (N, N) int32 matching
-    of the ``requests`` (N, N) of step ``state.t`` (same bookkeeping, no matching solve)."""
-    t = state.t
-    price = scenario.price[t]
-    trip_time = scenario.trip_time[t]
-    trip_cost = scenario.cost_per_step * trip_time
-    per_origin = served.sum(1, dtype=jnp.int32)
-    return state.replace(
-        idle=state.idle - per_origin,
-        in_transit=dispatch(state.in_transit, served, trip_time, config.arrival_delay),
-        requests=requests.sum(dtype=jnp.int32), served=per_origin,
-        served_demand=per_origin.sum(dtype=jnp.int32),
-        revenue=(served * price).sum(), trip_cost=(served * trip_cost).sum(),
-    )
-
-
 def _apply_step(state, served, flow, requests, scenario, config):
     """Matching, rebalancing and arrivals of one step with given decisions; (state, info)."""
-    state = matching_step_given(state, served, requests, scenario, config)
-    pax_reward = matching_reward(state, config)
-    rebalancing_cost = scenario.cost_per_step * (flow * scenario.rebalancing_time).sum()
-    info = {
-        "served_demand": state.served_demand, "requests": state.requests, "revenue": state.revenue,
-        "trip_cost": state.trip_cost, "rebalancing_cost": rebalancing_cost,
-        "rebalancing_vehicles": flow.sum(), "matching_reward": pax_reward,
-        "reward": pax_reward - rebalancing_cost,
-    }
+    state = apply_matching(state, served, requests, scenario, config)
+    info = step_info(state, flow, scenario, config)
     state = arrival_step(apply_rebalancing(state, flow, scenario, config))
     info["fleet"] = state.idle.sum() + state.in_transit.sum()
     return state, info
