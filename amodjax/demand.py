@@ -4,12 +4,17 @@
 CPU backend (about 0.4 us per draw here).  Rates are bounded and known when the scenario is
 built, so we draw by inverse-CDF search with a fixed number of terms instead: one uniform per
 cell and ``terms`` fused multiply-adds, exact up to a tail mass below ``TAIL`` (1e-12).
+
+The uniform of cell (i, j) is a counter-based hash of (key, i, j) (threefry), so a draw does
+not depend on the array's size: padding a city with masked regions leaves its requests
+unchanged (and it is faster than ``jax.random.uniform`` here).
 """
 
 from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+from jax.extend.random import threefry_2x32
 from scipy.stats import poisson
 
 TAIL = 1e-12
@@ -20,9 +25,25 @@ def poisson_terms(max_rate: float) -> int:
     return int(poisson.isf(TAIL, max(max_rate, 1e-6))) + 2
 
 
+def cell_uniform(key: jax.Array, shape: tuple[int, int], dtype=jnp.float32) -> jax.Array:
+    """Uniforms in [0, 1) of shape (n0, n1); cell (i, j) depends only on (key, i, j).
+
+    Each cell's counter ``i << 16 | j`` is hashed on its own (paired with a copy of itself, as
+    threefry hashes counters two by two), so any prefix block is the same at any size
+    (``n0 < 2**15``, ``n1 < 2**16``).
+    """
+    n0, n1 = shape
+    i = jnp.arange(n0, dtype=jnp.uint32)[:, None]
+    j = jnp.arange(n1, dtype=jnp.uint32)[None, :]
+    counter = ((i << 16) | j).reshape(-1)
+    bits = threefry_2x32(jax.random.key_data(key), jnp.concatenate([counter, counter ^ jnp.uint32(1 << 31)]))
+    mantissa = (bits[: counter.size] >> 9) | jnp.uint32(0x3F800000)  # a float in [1, 2)
+    return (jax.lax.bitcast_convert_type(mantissa, jnp.float32) - 1.0).reshape(n0, n1).astype(dtype)
+
+
 def sample_poisson(key: jax.Array, rate: jax.Array, terms: int) -> jax.Array:
-    """Poisson draws with the given rates (any shape), int32; ``terms`` is static."""
-    u = jax.random.uniform(key, rate.shape, rate.dtype)
+    """Poisson draws with rates ``rate`` (N, N), int32; ``terms`` is static."""
+    u = cell_uniform(key, rate.shape, rate.dtype)
     p = jnp.exp(-rate)
     cdf = p
     count = (u > cdf).astype(jnp.int32)

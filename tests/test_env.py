@@ -214,3 +214,16 @@ def test_jax_env_agrees_with_numpy_reference_on_kpis(policy_name, data_dir):
     for k in ("served_demand", "revenue", "trip_cost", "matching_reward", "rebalancing_cost", "reward"):
         np.testing.assert_allclose(np.asarray(infos[k]), ref[k], rtol=1e-5, atol=1e-2, err_msg=k)
     np.testing.assert_array_equal(ref["fleet"], int(scenario.fleet_size))
+
+
+def test_padded_regions_change_nothing():
+    """The same city padded with masked regions: same requests, same trajectory, same KPIs."""
+    from amodjax.scenario import pad
+
+    padded = pad(CITY, CITY.num_regions + 3)
+    env = E.AMoDEnv()
+    for policy in (no_rebalancing, equal_distribution):
+        a = jax.jit(lambda k, p=policy: rollout(env, p, k, CITY))(jax.random.key(6))
+        b = jax.jit(lambda k, p=policy: rollout(env, p, k, padded))(jax.random.key(6))
+        for k in ("requests", "served_demand", "revenue", "rebalancing_cost", "reward"):
+            np.testing.assert_allclose(np.asarray(a[k]), np.asarray(b[k]), rtol=1e-5, err_msg=k)
