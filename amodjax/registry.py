@@ -130,3 +130,4 @@ def _mpc(context: PolicyContext, arg: str | None, keys: jax.Array) -> dict[str, 
 
     config = MPCConfig() if arg is None else MPCConfig(horizon=int(arg))
     return mpc_episodes(context.scenario, keys, config, context.env.config)
+from amodjax import cql as _cql  # noqa: E402,F401  (registers "cql")
