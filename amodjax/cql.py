@@ -18,18 +18,21 @@ Our reading / simplification of "Learning to operate a fleet of cars":
   left child's share of the node's expected revenue over the next ``revenue_steps`` steps
   (``scenario.expected_revenue[t + 1 : t + 1 + revenue_steps]``).  ``bins**2`` states a node.
 * **Learning (the cascade).**  All nodes act at once every step and all learn from the same
-  global step reward, divided by a fixed scale (the mean expected revenue per step of the
-  episode, so Q values are O(1 / (1 - gamma))): one-step Q-learning,
-  ``Q_k(s, a) += alpha (r / scale + gamma max_a' Q_k(s', a') - Q_k(s, a))`` (no bootstrap at
-  the last step), epsilon-greedy exploration per node (epsilon decays linearly from
+  global step reward, centred by ED's mean step reward (one batch of training episodes) and
+  divided by a fixed scale (the mean expected revenue per step of the episode): one-step
+  Q-learning, ``Q_k(s, a) += alpha_eff (r' + gamma max_a' Q_k(s', a') - Q_k(s, a))`` (no
+  bootstrap at the last step; ``alpha_eff = max(alpha, 1 / visits)``, a sample average while a
+  cell is young, so the zero initialisation does not bias it), epsilon-greedy exploration per
+  node (epsilon decays linearly from
   ``epsilon`` to ``epsilon_final``).  Vectorised: ``batch`` episodes run under ``vmap`` in the
   real environment (its default rebalancing solver; a batch's episode count rounds ``episodes`` up)
   and at every step the TD errors of the
   batch that hit the same ``(node, state, action)`` cell are averaged into one update (so a
   batch of 1 is plain online Q-learning).  An episode is a ``lax.scan`` over steps, training a
   ``lax.scan`` over batches; everything is one compiled function.
-* **Greedy policy.**  ``argmax_a Q_k(s, a)``; ties (e.g. unvisited cells) go to the offset
-  closest to 0, so an untrained (all-zero) table is exactly the ED policy.
+* **Greedy policy.**  ``argmax_a Q_k(s, a)`` over the cells updated at least ``min_visits``
+  times; ties, and states with no such cell, go to the offset closest to 0, so an untrained
+  table is exactly the ED policy.
 
 Status (measured, 960 training episodes, 20 evaluation episodes, seed 0): the learned greedy
 policy is still clearly *worse* than ED and than no rebalancing (grid_city(): 971 vs ED 2592,
