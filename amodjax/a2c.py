@@ -37,11 +37,11 @@ class A2CConfig:
 
     network: str = "gcn"  # gcn | mlp | cnn
     episodes: int = 16_000
-    batch: int = 16  # episodes per update (1 = the reference)
+    batch: int = 2  # episodes per update (1 = the reference); 2 learns best per second (RESULTS.md)
     actor_lr: float = 1e-3
     critic_lr: float = 1e-3
     gamma: float = 0.97
-    updates_per_call: int = 10  # updates per compiled call (one progress/log/checkpoint tick)
+    updates_per_call: int = 50  # updates per compiled call (one progress/log/checkpoint tick)
     max_grad_norm: float | None = None  # the reference does not clip
 
     def __post_init__(self):

@@ -2,7 +2,7 @@
 
     python experiments/a2c_learning.py [--episodes 16000] [--data-dir ../shared/data] [--runs runs/learning]
 
-Trains, with the default A2C settings (batch 16, Adam 1e-3), on
+Trains, with the default A2C settings (batch 2, Adam 1e-3), on
 * the NYC 4x4 stand-in (scenario_nyc4x4_reconstructed.json, 0.5 / 7 / 3 / 0.5, T 60): GCN, MLP, CNN;
 * nyc_brooklyn (preset parameters, T 20): GCN;
 each followed by train.py's held-out evaluation (50 episodes, mean action, demand seeds not used
@@ -51,7 +51,7 @@ def smooth(y: np.ndarray, window: int) -> np.ndarray:
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--episodes", type=int, default=16_000)
-    p.add_argument("--batch", type=int, default=16)
+    p.add_argument("--batch", type=int, default=2)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--data-dir", type=Path, default=ROOT.parent / "shared" / "data")
     p.add_argument("--runs", type=Path, default=ROOT / "runs" / "learning", help="where checkpoints go")
