@@ -4,7 +4,7 @@
 
 Trains, with the default A2C settings (batch 2, Adam 1e-3), on
 * the NYC 4x4 stand-in (scenario_nyc4x4_reconstructed.json, 0.5 / 7 / 3 / 0.5, T 60): GCN, MLP, CNN;
-* nyc_brooklyn (preset parameters, T 20): GCN;
+* nyc_brooklyn (preset parameters, T 20): GCN, MLP;
 each followed by train.py's held-out evaluation (50 episodes, mean action, demand seeds not used
 in training, paired with ED on the same draws).  Writes ``experiments/results/a2c_learning.md``
 (the table), ``a2c_learning.json`` and ``a2c_learning_curves.png`` (reward vs episodes and vs
@@ -35,6 +35,7 @@ RUNS = [  # name, scenario options, network
     ("nyc4x4_mlp", ["--scenario", "nyc4x4"], "mlp"),
     ("nyc4x4_cnn", ["--scenario", "nyc4x4"], "cnn"),
     ("nyc_brooklyn_gcn", ["--scenario", "nyc_brooklyn"], "gcn"),
+    ("nyc_brooklyn_mlp", ["--scenario", "nyc_brooklyn"], "mlp"),  # for the paper table (CNN: grid cities only)
 ]
 
 
@@ -58,8 +59,6 @@ def main() -> None:
     p.add_argument("--only", nargs="*", help="run only these names")
     args = p.parse_args()
 
-    table = []
-    fig, (ax_ep, ax_s) = plt.subplots(1, 2, figsize=(11, 4))
     for name, scenario, network in RUNS:
         if args.only and name not in args.only:
             continue
@@ -73,7 +72,15 @@ def main() -> None:
         keep.mkdir(parents=True, exist_ok=True)
         for f in ("log.csv", "summary.json"):
             shutil.copy(out / f, keep / f)
-        s = json.loads((out / "summary.json").read_text())
+
+    # the table and the curves cover every run kept so far (so --only refreshes one row)
+    table = []
+    fig, (ax_ep, ax_s) = plt.subplots(1, 2, figsize=(11, 4))
+    for name, _, _ in RUNS:
+        keep = RESULTS / "a2c" / name
+        if not (keep / "summary.json").exists():
+            continue
+        s = json.loads((keep / "summary.json").read_text())
         ev = s["final_eval"]
         table.append({
             "run": name, "episodes": s["episodes"], "train_s": s["wall_s"],
@@ -82,7 +89,7 @@ def main() -> None:
             "served": ev["policy"]["served_demand"]["mean"], "ed_served": ev["ed"]["served_demand"]["mean"],
             "reb_cost": ev["policy"]["rebalancing_cost"]["mean"], "ed_reb_cost": ev["ed"]["rebalancing_cost"]["mean"],
         })
-        log = read_log(out / "log.csv")
+        log = read_log(keep / "log.csv")
         window = max(1, len(log["reward"]) // 50)
         ax_ep.plot(log["episodes"][window - 1:], smooth(log["reward"], window), label=name)
         ax_s.plot(log["wall_s"][window - 1:], smooth(log["reward"], window), label=name)
