@@ -21,8 +21,9 @@ from matplotlib.axes import Axes
 from matplotlib.collections import LineCollection
 from matplotlib.patches import FancyArrowPatch
 
-from amodjax.env import AMoDEnv, rebalancing_step
+from amodjax.env import AMoDEnv
 from amodjax.policies import Policy
+from amodjax.rollout import rollout
 from amodjax.scenario import Scenario
 
 # ---------------------------------------------------------------------------- city map
@@ -128,27 +129,14 @@ def episode_trace(env: AMoDEnv, policy: Policy, key: jax.Array, scenario: Scenar
 
     Returns host arrays: the per-step ``info`` (T,) of ``rollout``, and at each decision point
     ``idle`` (T, N) idle vehicles, ``in_transit`` (T,) vehicles on the road, ``action`` (T, N)
-    and the rebalancing ``flow`` (T, N, N) of the step (from :func:`amodjax.env.rebalancing_step`).
+    and the rebalancing ``flow`` (T, N, N) of the step.
     """
     return jax.tree.map(np.asarray, _trace(env, policy, key, scenario))
 
 
 @partial(jax.jit, static_argnums=(0, 1))
 def _trace(env: AMoDEnv, policy: Policy, key: jax.Array, scenario: Scenario) -> dict[str, jax.Array]:
-    reset_key, steps_key = jax.random.split(key)
-    obs, state = env.reset(reset_key, scenario)
-
-    def body(carry, step_key):
-        obs, state = carry
-        policy_key, env_key = jax.random.split(step_key)
-        action = policy(policy_key, obs, state, scenario)
-        _, flow = rebalancing_step(env_key, state, action, scenario, env.config)  # what step does
-        fleet = {"idle": state.idle, "in_transit": state.in_transit.sum(), "action": action, "flow": flow}
-        obs, state, _, _, info = env.step(env_key, state, action, scenario)
-        return (obs, state), {**info, **fleet}
-
-    _, trace = jax.lax.scan(body, (obs, state), jax.random.split(steps_key, scenario.steps))
-    return trace
+    return rollout(env, policy, key, scenario, trace=True)
 
 
 def kpi_panel(infos: Mapping[str, np.ndarray], ax: Axes | None = None, *, title: str | None = None) -> Axes:
