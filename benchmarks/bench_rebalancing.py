@@ -48,18 +48,19 @@ def make_batch(rng, n, batch):
 
 def skip_reason(name, n, batch, quick):
     """Why a combination is not run (None = run it)."""
-    work = n * n * batch
     if name.startswith("boxosqp") and (n > 16 or batch > 1):
         return "boxosqp ~0.15-0.3 s/instance"
     if name.startswith("highs") and n >= 400:
         return "HiGHS at N=400 too slow"
     if name.startswith("highs") and batch > 1:
         return "host callback runs sequentially: per-instance time = batch 1"
-    if name.startswith(("admm", "ssp")) and n >= 400:
+    if name.startswith("admm") and n > 16 and batch > 1:
+        return "admm is not accurate beyond N=16 (see batch 1)"
+    if name.startswith("ssp") and n * n * batch > 64 * 64 * 1024:
+        return "minutes on 2 cores; per-instance time is flat in the batch at this N (see smaller batches)"
+    if name.startswith("admm") and n >= 400:
         return "minutes on 2 cores"
-    if name.startswith(("admm", "ssp")) and batch > 1 and work > 16 * 16 * 1024:
-        return "too slow on 2 cores"
-    if quick and n > 16 and batch > 1:
+    if quick and n > 16 and (batch > 1 or n >= 400):
         return "--quick"
     return None
 
