@@ -1,7 +1,8 @@
 """Rebalancing policies: pure functions ``(key, obs, state, scenario) -> action (N,)``.
 
 An action is the desired share of the idle vehicles per region (a point of the simplex);
-the environment turns it into desired counts and an integer min-cost flow.
+the environment turns it into desired counts and an integer min-cost flow.  Commands find
+policies by name through :mod:`amodjax.registry`.
 """
 
 from __future__ import annotations
@@ -30,5 +31,3 @@ def no_rebalancing(key: jax.Array, obs: jax.Array, state: EnvState, scenario: Sc
     # floor(idle_i / total * total) <= idle_i: nobody has a deficit, the optimal flow is 0.
     return jnp.where(total > 0, idle / jnp.where(total > 0, total, 1.0), equal_distribution(key, obs, state, scenario))
 
-
-BASELINES: dict[str, Policy] = {"ed": equal_distribution, "none": no_rebalancing}

@@ -63,7 +63,7 @@ def split_name(name: str) -> tuple[str, str | None]:
 
 
 def known(name: str) -> bool:
-    base, arg = split_name(name)
+    base, _ = split_name(name)
     return base in POLICIES or base in HOST_RUNNERS
 
 
