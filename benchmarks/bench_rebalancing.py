@@ -3,7 +3,7 @@
 Usage: ``python benchmarks/bench_rebalancing.py [--quick]``.  Prints one markdown table
 (backend x N x batch): microseconds per instance (compile excluded, median of repeats,
 ``block_until_ready``) and the relative objective gap ``(obj - opt) / max(opt, 1)``
-against the exact optimum (:func:`amodjax.exact.rebalancing_lp`) on a sample.
+against the exact optimum (:func:`amodjax.solvers.exact.rebalancing_lp`) on a sample.
 """
 
 from __future__ import annotations
@@ -15,8 +15,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from amodjax.exact import rebalancing_lp
-from amodjax.rebalancing import RebalancingSolver, flow_cost, rebalance
+from amodjax.solvers import RebalancingSolver, flow_cost, rebalance
+from amodjax.solvers.exact import rebalancing_lp
 
 BACKENDS = {
     "ssp (default)": RebalancingSolver(),

@@ -19,15 +19,15 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import DATA_DIR, markdown_table  # noqa: E402
 
-from amodjax.city_json import load_city  # noqa: E402
-from amodjax.demand import episode_requests  # noqa: E402
-from amodjax.env import AMoDEnv, EnvConfig  # noqa: E402
-from amodjax.evaluation import evaluate_policy  # noqa: E402
+from amodjax.cities.city_json import load_city  # noqa: E402
+from amodjax.core.demand import episode_requests  # noqa: E402
+from amodjax.core.env import AMoDEnv, EnvConfig  # noqa: E402
+from amodjax.core.scenario import to_numpy  # noqa: E402
+from amodjax.eval.evaluation import evaluate_policy  # noqa: E402
 from amodjax.policies import equal_distribution  # noqa: E402
-from amodjax.rebalancing import RebalancingSolver  # noqa: E402
-from amodjax.reference import equal_distribution as ref_ed  # noqa: E402
-from amodjax.reference import run_episode  # noqa: E402
-from amodjax.scenario import to_numpy  # noqa: E402
+from amodjax.solvers import RebalancingSolver  # noqa: E402
+from amodjax.testing.reference import equal_distribution as ref_ed  # noqa: E402
+from amodjax.testing.reference import run_episode  # noqa: E402
 
 
 def main() -> None:

@@ -16,10 +16,10 @@ import matplotlib
 matplotlib.use("Agg")
 import numpy as np  # noqa: E402
 
-from amodjax.env import AMoDEnv  # noqa: E402
-from amodjax.plot import city_map, episode_trace  # noqa: E402
+from amodjax.cities.synthetic import grid_city  # noqa: E402
+from amodjax.core.env import AMoDEnv  # noqa: E402
 from amodjax.policies import equal_distribution  # noqa: E402
-from amodjax.synthetic import grid_city  # noqa: E402
+from amodjax.viz.plot import city_map, episode_trace  # noqa: E402
 
 OUT = Path(__file__).resolve().parent
 

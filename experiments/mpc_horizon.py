@@ -15,8 +15,8 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from amodjax.city_json import load_city
-from amodjax.mpc import MPCConfig, mpc_episodes
+from amodjax.cities.city_json import load_city
+from amodjax.policies.mpc import MPCConfig, mpc_episodes
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -1,0 +1,1 @@
+"""Learning agents: actor-critic networks (GCN, MLP, CNN), the masked Dirichlet policy, A2C, checkpoints."""

@@ -1,0 +1,262 @@
+"""A2C as the reference (Gammelli et al. 2021), vectorised and compiled end to end.
+
+Per episode: discounted returns (gamma 0.97) standardised within the episode (torch's
+unbiased std, + float32 eps), advantage ``R - V`` without gradient into the critic, actor loss
+``sum_t -log pi(a_t) A_t``, critic loss ``sum_t smooth_l1(V_t, R_t)``, separate Adam optimisers.
+Vectorised: each update averages those per-episode losses over a batch of episodes rolled out
+under ``vmap`` by the shared episode loop (:func:`amodjax.core.episode.rollout`).
+
+``make_train(config, env)`` returns ``init(key, scenario)`` and a compiled
+``train_chunk(state, scenario, n)`` that runs ``n`` updates under ``lax.scan`` (PureJaxRL style).
+The scenario is an argument, not a closure, so training seeds and stacked cities are ``vmap``
+axes: ``jax.vmap(train_chunk, in_axes=(0, None, None))`` trains several seeds on one city.
+The key of update ``u`` is ``fold_in(run_key, u)``, so a run resumed from a checkpoint
+continues exactly as the uninterrupted run would.
+
+Faithful mode (the paper's setting): ``batch=1``, ``actor_lr=critic_lr=1e-3``, 16,000 episodes.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, fields
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from flax import struct
+
+from amodjax.agents.distributions import MaskedDirichlet
+from amodjax.agents.networks import KINDS, NetworkKind, init_params, make_actor_critic
+from amodjax.core.env import AMoDEnv, EnvConfig
+from amodjax.core.episode import ACTION_MODES, ActionMode, Transition, rollout
+from amodjax.core.scenario import Scenario
+
+EPS = float(np.finfo(np.float32).eps)  # the reference's eps in the return standardisation
+
+
+@dataclass(frozen=True)
+class A2CConfig:
+    """Hyper-parameters of a training run (hashable; saved with every checkpoint).
+
+    ``grid_shape`` is the city's ``(nlat, nlon)`` for the CNN (which only runs on that grid);
+    ``None`` for the GCN (any city) and the MLP (any city with the same number of regions).
+    """
+
+    network: NetworkKind = "gcn"
+    episodes: int = 16_000
+    batch: int = 2  # episodes per update (1 = the reference); 2 learns best per second (RESULTS.md)
+    actor_lr: float = 1e-3
+    critic_lr: float = 1e-3
+    gamma: float = 0.97
+    updates_per_call: int = 50  # updates per compiled call (one progress/log/checkpoint tick)
+    max_grad_norm: float | None = None  # the reference does not clip
+    grid_shape: tuple[int, int] | None = None
+
+    def __post_init__(self):
+        if self.network not in KINDS:
+            raise ValueError(f"unknown network {self.network!r} (one of {KINDS})")
+        for name in ("episodes", "batch", "updates_per_call"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.episodes % self.batch:
+            raise ValueError(f"episodes ({self.episodes}) must be a multiple of batch ({self.batch})")
+        if not 0 < self.gamma <= 1:
+            raise ValueError(f"gamma must be in (0, 1], got {self.gamma}")
+        for name in ("actor_lr", "critic_lr"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+        if self.grid_shape is not None:  # JSON gives a list back
+            object.__setattr__(self, "grid_shape", tuple(int(x) for x in self.grid_shape))
+        if self.network == "cnn" and self.grid_shape is None:
+            raise ValueError("network 'cnn' needs grid_shape=(nlat, nlon): it runs on grid cities only")
+
+    @property
+    def updates(self) -> int:
+        return self.episodes // self.batch
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> A2CConfig:
+        known = {f.name for f in fields(cls)}
+        return cls(**{k: v for k, v in d.items() if k in known})
+
+
+@struct.dataclass
+class TrainState:
+    params: dict  # {"actor": ..., "critic": ...}
+    opt_state: dict  # {"actor": ..., "critic": ...}
+    update: jax.Array  # () int32, updates done so far
+    run_key: jax.Array  # key of the run; update u uses fold_in(run_key, u)
+
+
+def grid_shape(scenario: Scenario) -> tuple[int, int] | None:
+    """(nlat, nlon) when the regions' coordinates are the cells of a full grid, else None."""
+    coords = np.asarray(scenario.coords)[np.asarray(scenario.node_mask)]
+    if coords.size == 0 or not np.allclose(coords, np.round(coords)) or coords.min() < 0:
+        return None
+    shape = tuple(int(x) for x in coords.max(0) + 1)
+    if shape[0] * shape[1] != scenario.num_regions or len({tuple(c) for c in coords}) != len(coords):
+        return None
+    return shape
+
+
+def _optimizer(lr: float, max_grad_norm: float | None) -> optax.GradientTransformation:
+    adam = optax.adam(lr)
+    return adam if max_grad_norm is None else optax.chain(optax.clip_by_global_norm(max_grad_norm), adam)
+
+
+def standardized_returns(rewards: jax.Array, gamma: float) -> jax.Array:
+    """Discounted returns (T,) of one episode, standardised as the reference (unbiased std)."""
+
+    def back(carry, r):
+        carry = r + gamma * carry
+        return carry, carry
+
+    _, returns = jax.lax.scan(back, jnp.zeros((), rewards.dtype), rewards, reverse=True)
+    return (returns - returns.mean()) / (returns.std(ddof=1) + EPS)
+
+
+def _record_sample(tr: Transition):
+    return tr.obs, tr.action, tr.reward, tr.info
+
+
+class A2C:
+    """Actor-critic networks of one kind plus the loss of a batch of episodes on a scenario."""
+
+    def __init__(self, config: A2CConfig, env: AMoDEnv):
+        self.config, self.env = config, env
+        self.actor_opt = _optimizer(config.actor_lr, config.max_grad_norm)
+        self.critic_opt = _optimizer(config.critic_lr, config.max_grad_norm)
+
+    # -- networks --------------------------------------------------------------------------
+    def networks(self, scenario: Scenario):
+        """(actor, critic) flax modules for the scenario's size (the GCN's parameters fit any size)."""
+        return make_actor_critic(self.config.network, num_regions=scenario.num_regions,
+                                 grid_shape=self.config.grid_shape)
+
+    def concentration(self, actor_params, obs: jax.Array, scenario: Scenario) -> jax.Array:
+        """(N,) Dirichlet concentration at ``obs`` (N, F)."""
+        return self.networks(scenario)[0].apply(actor_params, obs, scenario.adjacency, scenario.node_mask)
+
+    def value(self, critic_params, obs: jax.Array, scenario: Scenario) -> jax.Array:
+        """() state value at ``obs`` (N, F)."""
+        return self.networks(scenario)[1].apply(critic_params, obs, scenario.adjacency, scenario.node_mask)
+
+    def policy(self, actor_params, mode: ActionMode = "mean"):
+        """A :data:`amodjax.core.episode.Policy` from actor parameters: Dirichlet mean or sample."""
+        if mode not in ACTION_MODES:
+            raise ValueError(f"action mode must be one of {ACTION_MODES}, got {mode!r}")
+
+        def act(key, obs, state, scenario):
+            dist = MaskedDirichlet(self.concentration(actor_params, obs, scenario), scenario.node_mask)
+            return dist.mean() if mode == "mean" else dist.sample(seed=key)
+
+        return act
+
+    def init(self, key: jax.Array, scenario: Scenario) -> TrainState:
+        init_key, run_key = jax.random.split(key)
+        obs, _ = self.env.reset(jax.random.key(0), scenario)
+        actor, critic = self.networks(scenario)
+        params = init_params(init_key, actor, critic, obs, scenario.adjacency, scenario.node_mask)
+        opt_state = {"actor": self.actor_opt.init(params["actor"]),
+                     "critic": self.critic_opt.init(params["critic"])}
+        return TrainState(params=params, opt_state=opt_state, update=jnp.zeros((), jnp.int32),
+                          run_key=run_key)
+
+    # -- one update ------------------------------------------------------------------------
+    def collect(self, actor_params, key: jax.Array, scenario: Scenario):
+        """One episode with sampled actions: obs (T, N, F), actions (T, N), rewards (T,), info."""
+        return rollout(self.env, self.policy(actor_params, "sample"), key, scenario, _record_sample)
+
+    def losses(self, params, obs, actions, rewards, scenario: Scenario):
+        """Reference A2C losses of one episode (summed over steps)."""
+        returns = standardized_returns(rewards, self.config.gamma)
+        conc = jax.vmap(lambda o: self.concentration(params["actor"], o, scenario))(obs)
+        log_prob = jax.vmap(lambda c, a: MaskedDirichlet(c, scenario.node_mask).log_prob(a))(conc, actions)
+        values = jax.vmap(lambda o: self.value(params["critic"], o, scenario))(obs)
+        advantage = jax.lax.stop_gradient(returns - values)
+        actor_loss = -(log_prob * advantage).sum()
+        critic_loss = optax.huber_loss(values, returns, delta=1.0).sum()  # = smooth L1
+        return actor_loss, critic_loss
+
+    def update(self, ts: TrainState, scenario: Scenario) -> tuple[TrainState, dict]:
+        cfg = self.config
+        key = jax.random.fold_in(ts.run_key, ts.update)
+        keys = jax.random.split(key, cfg.batch)
+        obs, actions, rewards, info = jax.vmap(lambda k: self.collect(ts.params["actor"], k, scenario))(keys)
+
+        def total(params):
+            a, c = jax.vmap(lambda o, act, r: self.losses(params, o, act, r, scenario))(obs, actions, rewards)
+            return a.mean() + c.mean(), (a.mean(), c.mean())
+
+        # actor and critic parameters are disjoint, so one gradient of the sum gives both
+        grads, (actor_loss, critic_loss) = jax.grad(total, has_aux=True)(ts.params)
+        new_params, new_opt = {}, {}
+        for part, opt in (("actor", self.actor_opt), ("critic", self.critic_opt)):
+            upd, new_opt[part] = opt.update(grads[part], ts.opt_state[part], ts.params[part])
+            new_params[part] = optax.apply_updates(ts.params[part], upd)
+        metrics = {
+            "reward": rewards.sum(1).mean(),
+            "served_demand": info["served_demand"].sum(1).mean(),
+            "rebalancing_cost": info["rebalancing_cost"].sum(1).mean(),
+            "actor_loss": actor_loss,
+            "critic_loss": critic_loss,
+        }
+        return ts.replace(params=new_params, opt_state=new_opt, update=ts.update + 1), metrics
+
+
+def make_train(config: A2CConfig, env: AMoDEnv):
+    """``(agent, init(key, scenario) -> TrainState, train_chunk(state, scenario, n) -> (state, metrics))``.
+
+    Both are jitted; ``train_chunk`` (``n`` static, ``config.updates_per_call`` by default) runs
+    ``n`` updates under ``lax.scan`` and returns metrics with a leading axis of length ``n``.
+    """
+    agent = A2C(config, env)
+
+    @partial(jax.jit, static_argnums=2)
+    def train_chunk(ts: TrainState, scenario: Scenario, n: int = config.updates_per_call):
+        return jax.lax.scan(lambda s, _: agent.update(s, scenario), ts, None, length=n)
+
+    return agent, jax.jit(agent.init), train_chunk
+
+
+def check_compatible(meta: dict, env: AMoDEnv, scenario: Scenario, what: str = "checkpoint") -> A2CConfig:
+    """The checkpoint's A2C config, after checking that ``env`` and ``scenario`` fit it.
+
+    Raises ``ValueError`` naming each differing environment field, or the network's size /
+    grid constraint that the scenario breaks.
+    """
+    config = A2CConfig.from_dict(meta["a2c"])
+    if "env" not in meta:
+        raise ValueError(f"{what} has no environment configuration (written by an older version): retrain it")
+    trained = EnvConfig.from_dict(meta["env"])
+    diff = trained.differences(env.config)
+    if diff:
+        raise ValueError(f"{what} was trained with another environment (trained vs requested): " + "; ".join(diff))
+    if config.network == "mlp" and meta.get("num_regions") not in (None, scenario.num_regions):
+        raise ValueError(f"{what} is an MLP for {meta['num_regions']} regions; this city has {scenario.num_regions}")
+    if config.network == "cnn" and grid_shape(scenario) != config.grid_shape:
+        raise ValueError(f"{what} is a CNN for the {config.grid_shape} grid; "
+                         f"this city's grid is {grid_shape(scenario)}")
+    return config
+
+
+def policy_from_checkpoint(path, env: AMoDEnv, scenario: Scenario, mode: ActionMode = "mean"):
+    """The trained policy stored at ``path`` (a checkpoint file or a run directory): (policy, meta).
+
+    The networks are rebuilt from the checkpoint's own configuration for ``scenario``: a GCN
+    policy runs on any city (transfer); MLP and CNN policies need the same number of regions
+    (the CNN: the same grid).  ``env`` must be configured as in training (checked field by field).
+    """
+    from amodjax.agents import checkpoint
+
+    file = checkpoint.resolve(path)
+    meta = checkpoint.load_meta(file)
+    config = check_compatible(meta, env, scenario, str(file))
+    agent = A2C(config, env)
+    state, _ = checkpoint.load(file, agent.init(jax.random.key(0), scenario))
+    return agent.policy(state.params["actor"], mode), meta

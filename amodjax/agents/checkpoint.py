@@ -1,0 +1,83 @@
+"""Checkpoints: a training state plus the configuration it was trained with, written atomically.
+
+A checkpoint is one msgpack file (flax.serialization) holding the state dict of a
+:class:`amodjax.agents.a2c.TrainState` (PRNG keys as raw key data) and a JSON string of metadata
+(A2C config, environment config, scenario options).  It is written to a temporary file in the
+same directory, flushed and fsynced, then moved over the old one with ``os.replace``: a crash
+while saving leaves the previous checkpoint intact.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from pathlib import Path
+
+import jax
+from flax import serialization
+
+LAST, BEST = "checkpoint_last.msgpack", "checkpoint_best.msgpack"
+
+
+def atomic_write_bytes(path: Path, data: bytes) -> None:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def atomic_write_text(path: Path, text: str) -> None:
+    atomic_write_bytes(path, text.encode())
+
+
+def _is_key(x) -> bool:
+    return isinstance(x, jax.Array) and jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key)
+
+
+def _keys_to_data(tree):
+    return jax.tree.map(lambda x: jax.random.key_data(x) if _is_key(x) else x, tree)
+
+
+def save(path: Path, train_state, meta: dict) -> None:
+    """Write ``train_state`` (a pytree) and ``meta`` (JSON-able) atomically to ``path``."""
+    state = serialization.to_state_dict(_keys_to_data(train_state))
+    blob = serialization.msgpack_serialize({"state": state, "meta": json.dumps(meta)})
+    atomic_write_bytes(path, blob)
+
+
+def load_meta(path: Path) -> dict:
+    return json.loads(_read(path)["meta"])
+
+
+def load(path: Path, target) -> tuple[object, dict]:
+    """Restore a checkpoint into the structure of ``target`` (a freshly initialised state)."""
+    raw = _read(path)
+    restored = serialization.from_state_dict(_keys_to_data(target), raw["state"])
+    restored = jax.tree.map(lambda t, r: jax.random.wrap_key_data(r) if _is_key(t) else jax.numpy.asarray(r),
+                            target, restored)  # PRNG keys back where the target has them
+    return restored, json.loads(raw["meta"])
+
+
+def resolve(path: str | Path) -> Path:
+    """A checkpoint file: ``path`` itself, or the last checkpoint inside a run directory."""
+    path = Path(path)
+    if path.is_dir():
+        path = path / LAST
+    if not path.is_file():
+        raise FileNotFoundError(f"no checkpoint at {path}")
+    return path
+
+
+def _read(path: Path) -> dict:
+    with open(path, "rb") as f:
+        return serialization.msgpack_restore(f.read())

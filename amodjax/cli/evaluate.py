@@ -1,0 +1,111 @@
+"""Evaluate rebalancing policies on cities (``amodjax-evaluate`` / ``evaluate.py``): many episodes, vmapped.
+
+Each (policy, scenario) pair is compiled once.  Single run (the stable contract):
+
+    python evaluate.py --scenario grid4x4 --policy ed --episodes 100 --batch 50 --seed 0 --out ed.json
+
+Sweep (several policies x several scenarios, paired on the same demand draws per seed), with a
+paper-style table (reward with % deviation from the oracle, served demand, rebalancing cost):
+
+    python evaluate.py --scenario nyc4x4 nyc_brooklyn --data-dir DIR --policy ed none mpc checkpoint:runs/x \\
+        --episodes 50 --out sweep.json --table sweep.md --csv sweep.csv
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+from amodjax.cli.options import add_scenario_args, env_config_from_args, scenario_from_args
+from amodjax.core.env import AMoDEnv
+from amodjax.core.episode import ACTION_MODES
+from amodjax.core.scenario import ScenarioError
+from amodjax.eval.evaluation import summarize
+from amodjax.eval.tables import format_run, format_table, write_csv
+from amodjax.policies import registry
+
+
+def positive_int(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+    return value
+
+
+def policy_name(text: str) -> str:
+    if registry.known(text) and (not text.startswith("checkpoint") or len(text) > len("checkpoint:")):
+        return text
+    known = ", ".join(registry.names())
+    raise argparse.ArgumentTypeError(f"unknown policy {text!r} (choose {known} or checkpoint:PATH)")
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_scenario_args(p)
+    p.set_defaults(scenario=["grid4x4"])
+    for action in p._actions:  # --scenario takes one or more names here
+        if action.dest == "scenario":
+            action.nargs = "+"
+    p.add_argument("--policy", nargs="+", default=["ed"], type=policy_name,
+                   help=f"one or more of {', '.join(registry.names())}, checkpoint:PATH (a train.py run "
+                        "directory or checkpoint file); mpc:H sets the MPC horizon")
+    p.add_argument("--action", choices=ACTION_MODES, default="mean",
+                   help="for checkpoint policies: Dirichlet mean (default) or sampled actions (the reference)")
+    p.add_argument("--episodes", type=positive_int, default=100, help="episodes (= demand seeds) per policy")
+    p.add_argument("--batch", type=positive_int, default=100, help="episodes per vmapped batch")
+    p.add_argument("--seed", type=int, default=0, help="seed of the demand draws (episode i uses fold_in(seed, i))")
+    p.add_argument("--devices", type=int, default=None,
+                   help="shard each batch over this many JAX devices (default: all that JAX sees)")
+    p.add_argument("--out", type=Path, help="write the results as JSON here")
+    p.add_argument("--table", type=Path, help="write the markdown table here")
+    p.add_argument("--csv", type=Path, help="write one CSV row per (scenario, policy) here")
+    return p.parse_args(argv)
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    env = AMoDEnv(env_config_from_args(args))
+    results, t0 = [], time.perf_counter()
+    for name in args.scenario:
+        try:
+            scenario = scenario_from_args(args, name)
+        except ScenarioError as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 2
+        context = registry.PolicyContext(env, scenario, args.action)
+        for policy in args.policy:
+            try:
+                run = registry.evaluate(policy, context, args.episodes, args.batch, args.seed, args.devices)
+            except (FileNotFoundError, ValueError) as e:
+                print(f"error: {e}", file=sys.stderr)
+                return 2
+            result = {
+                "scenario": name, "policy": policy, "episodes": args.episodes, "seed": args.seed,
+                "batch": args.batch, "solver": args.solver, "steps": scenario.steps, "action": args.action,
+                **summarize(run["per_episode"]),
+                "wall_s": run["wall_s"], "compile_s": run["compile_s"], "episodes_per_s": run["episodes_per_s"],
+                "per_episode": {k: v.tolist() for k, v in run["per_episode"].items()},
+            }
+            print(format_run(result), flush=True)
+            results.append(result)
+    sweep_s = time.perf_counter() - t0
+    table = format_table(results)
+    if len(results) > 1:
+        print(f"\n{table}\n\nsweep wall-clock {sweep_s:.1f} s (compilation included)")
+    if args.out:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        doc = results[0] if len(results) == 1 else {"results": results, "table": table, "sweep_s": sweep_s}
+        args.out.write_text(json.dumps(doc, indent=2))
+    if args.table:
+        args.table.parent.mkdir(parents=True, exist_ok=True)
+        args.table.write_text(table + "\n")
+    if args.csv:
+        write_csv(args.csv, results)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

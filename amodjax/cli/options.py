@@ -1,0 +1,51 @@
+"""Command-line options shared by ``amodjax-train`` and ``amodjax-evaluate``: which city, which environment."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from amodjax import solvers
+from amodjax.cities import DATA_DIR_ENV, PRESETS, default_data_dir, load_scenario
+from amodjax.core.env import MATCHING_OBJECTIVES, EnvConfig
+from amodjax.core.scenario import Scenario
+from amodjax.solvers import RebalancingSolver
+
+SCENARIO_KNOBS = ("data_dir", "demand_ratio", "json_hr", "json_tstep", "beta", "steps", "city_seed")
+
+
+def add_scenario_args(parser: argparse.ArgumentParser) -> None:
+    g = parser.add_argument_group("scenario")
+    g.add_argument("--scenario", default="grid4x4",
+                   help="built-in synthetic city gridNxM (default grid4x4) or starN (star-to-complete), "
+                        f"a preset ({', '.join(sorted(PRESETS))}) read from --data-dir, or a path to a "
+                        "reference-format JSON file")
+    g.add_argument("--data-dir", type=Path, default=default_data_dir(),
+                   help=f"directory holding scenario_<city>.json files for presets (default ${DATA_DIR_ENV} "
+                        "or ./data)")
+    g.add_argument("--demand-ratio", type=float, help="multiplier of the JSON demand rates")
+    g.add_argument("--json-hr", type=int, help="hour of the day the episode starts (JSON cities)")
+    g.add_argument("--json-tstep", type=int, help="minutes per step (JSON cities)")
+    g.add_argument("--beta", type=float, help="operating cost per vehicle-minute ($)")
+    g.add_argument("--steps", type=int, help="episode length T in steps")
+    g.add_argument("--city-seed", type=int, default=0, help="seed of the synthetic city's prices/demand jitter")
+    e = parser.add_argument_group("environment")
+    e.add_argument("--solver", choices=solvers.available(), default=RebalancingSolver().backend,
+                   help="rebalancing solver backend")
+    e.add_argument("--matching-objective", choices=MATCHING_OBJECTIVES, default="price",
+                   help="matching LP objective: price (reference code) or profit (paper)")
+    e.add_argument("--no-clip", dest="clip", action="store_false",
+                   help="do not clip the per-step matching reward at 0 (the reference clips)")
+
+
+def scenario_from_args(args: argparse.Namespace, name: str | None = None) -> Scenario:
+    """Build the scenario ``name`` (default ``args.scenario``) with the options' knobs.
+
+    Raises ScenarioError with a clear message for an unknown or malformed scenario.
+    """
+    return load_scenario(args.scenario if name is None else name, **{k: getattr(args, k) for k in SCENARIO_KNOBS})
+
+
+def env_config_from_args(args: argparse.Namespace) -> EnvConfig:
+    return EnvConfig(matching_objective=args.matching_objective, clip_matching_reward=args.clip,
+                     solver=RebalancingSolver(backend=args.solver))

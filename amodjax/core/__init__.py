@@ -1,0 +1,1 @@
+"""The simulator: scenarios (the city as arrays), the pure-functional environment and its parts, the episode loop."""

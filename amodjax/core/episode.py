@@ -1,0 +1,114 @@
+"""The episode loop: one ``lax.scan`` over the steps of an episode, recording what a caller needs.
+
+Every place that plays an episode step by step (evaluation, A2C's data collection, CQL's
+training, the traces behind the plots, MPC's demand) goes through :func:`rollout` and the key
+helpers below, so that an episode's demand depends on its key alone and every policy rolled out
+with one key meets the same requests (paired comparisons).
+
+Keys: episode ``i`` of seed ``s`` has key ``fold_in(key(s), i)`` (:func:`episode_keys`, independent
+of the batch size).  An episode key splits into the demand (reset) key and one key per step
+(:func:`split_episode_key`); a step key splits into the policy's key and the environment's
+(solver tie-break) key (:func:`split_step_key`).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any, Literal, get_args
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from amodjax.core.env import AMoDEnv, EnvState
+from amodjax.core.scenario import Scenario
+
+Policy = Callable[[jax.Array, jax.Array, EnvState, Scenario], jax.Array]
+"""``(key, obs (N, F), state, scenario) -> action (N,)``: desired shares of the idle vehicles."""
+ActionMode = Literal["mean", "sample"]  # a stochastic policy acts with its mean or with a sample
+ACTION_MODES: tuple[str, ...] = get_args(ActionMode)
+
+
+def episode_keys(seed: int, episodes: int) -> jax.Array:
+    """(episodes,) keys; key ``i`` = ``fold_in(key(seed), i)``: independent of the batch size."""
+    base = jax.random.key(seed)
+    return jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.arange(episodes))
+
+
+def split_episode_key(key: jax.Array, steps: int) -> tuple[jax.Array, jax.Array]:
+    """(demand/reset key, (steps,) step keys) of one episode."""
+    reset_key, steps_key = jax.random.split(key)
+    return reset_key, jax.random.split(steps_key, steps)
+
+
+def split_step_key(key: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """(policy key, environment key) of one step."""
+    policy_key, env_key = jax.random.split(key)
+    return policy_key, env_key
+
+
+@struct.dataclass
+class Transition:
+    """One step as :func:`rollout` sees it; a ``record`` function picks what to keep.
+
+    ``obs`` (N, F) and ``state`` are the decision point, ``action`` (N,) what the policy chose
+    (with ``policy_key``), ``reward`` () and ``info`` the step's KPIs, ``flow`` (N, N) the
+    rebalancing flow applied, ``next_obs`` / ``next_state`` the next decision point.
+    """
+
+    policy_key: jax.Array
+    obs: jax.Array
+    state: EnvState
+    action: jax.Array
+    reward: jax.Array
+    info: dict
+    flow: jax.Array
+    next_obs: jax.Array
+    next_state: EnvState
+
+
+Record = Callable[[Transition], Any]
+
+
+def record_kpis(tr: Transition) -> dict[str, jax.Array]:
+    """The step's KPIs plus ``fleet`` (idle + in transit after the step: constant, vehicles are conserved)."""
+    return {**tr.info, "fleet": tr.next_state.idle.sum() + tr.next_state.in_transit.sum()}
+
+
+def record_trace(tr: Transition) -> dict[str, jax.Array]:
+    """:func:`record_kpis` plus ``idle`` (N,), ``in_transit`` () on the road, ``action`` (N,), ``flow`` (N, N)."""
+    return {**record_kpis(tr), "idle": tr.state.idle, "in_transit": tr.state.in_transit.sum(),
+            "action": tr.action, "flow": tr.flow}
+
+
+def rollout(env: AMoDEnv, policy: Policy, key: jax.Array, scenario: Scenario,
+            record: Record = record_kpis) -> Any:
+    """One episode of ``scenario.steps`` steps; ``record`` of every step, stacked on a leading (T,) axis.
+
+    The default records the per-step KPIs (``info`` plus ``fleet``); :func:`record_trace` adds
+    the idle vehicles, the action and the flow at each decision point.
+    """
+    reset_key, step_keys = split_episode_key(key, scenario.steps)
+    obs, state = env.reset(reset_key, scenario)
+
+    def body(carry, step_key):
+        obs, state = carry
+        policy_key, env_key = split_step_key(step_key)
+        action = policy(policy_key, obs, state, scenario)
+        next_obs, next_state, reward, _, info, flow = env.step_with_flow(env_key, state, action, scenario)
+        tr = Transition(policy_key, obs, state, action, reward, info, flow, next_obs, next_state)
+        return (next_obs, next_state), record(tr)
+
+    _, recorded = jax.lax.scan(body, (obs, state), step_keys)
+    return recorded
+
+
+def batch_rollout(env: AMoDEnv, policy: Policy, keys: jax.Array, scenario: Scenario,
+                  record: Record = record_kpis) -> Any:
+    """:func:`rollout` vmapped over ``keys`` (B,); recorded arrays (B, T, ...)."""
+    return jax.vmap(lambda k: rollout(env, policy, k, scenario, record))(keys)
+
+
+def episode_totals(infos: dict[str, jax.Array]) -> dict[str, jax.Array]:
+    """Sum the per-step KPIs over the (last) step axis."""
+    return {k: jnp.sum(v, axis=-1) for k, v in infos.items() if k not in ("fleet", "action_sanitised")}

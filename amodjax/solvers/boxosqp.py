@@ -1,0 +1,41 @@
+"""``boxosqp``: ``jaxopt.BoxOSQP`` on the LP relaxation of the transportation problem, then repair."""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+
+from amodjax.solvers.admm import split_tie_break_key
+from amodjax.solvers.common import INF, perturbed_cost, repair
+from amodjax.solvers.registry import RebalancingSolver, register
+
+
+def _boxosqp_relaxation(idle, desired, cost, mask, iterations, tol, key, noise):
+    """``jaxopt.BoxOSQP`` on the same transportation relaxation; (N, N) fractional plan."""
+    from jaxopt import BoxOSQP
+
+    n = idle.shape[0]
+    arcs = mask[:, None] & mask[None, :]
+    scale = jnp.maximum(jnp.sum(idle) / jnp.maximum(jnp.sum(mask), 1), 1.0).astype(jnp.float32)
+    cost = perturbed_cost(jnp.where(arcs, cost, 0.0), key, noise)
+    q = (cost / jnp.maximum(jnp.max(cost), 1e-6)).ravel()
+
+    def matvec_a(_, v):
+        x = v.reshape(n, n)
+        return jnp.concatenate([x.sum(1), x.sum(0), v])
+
+    lower = jnp.concatenate([idle / scale, desired / scale, jnp.zeros(n * n)])
+    upper = jnp.concatenate([idle / scale, jnp.full(n, INF), jnp.where(arcs, INF, 0.0).ravel()])
+    solver = BoxOSQP(matvec_Q=lambda _, v: jnp.zeros_like(v), matvec_A=matvec_a,
+                     maxiter=iterations, tol=tol, check_primal_dual_infeasability=False,
+                     implicit_diff=False)
+    sol = solver.run(params_obj=(None, q), params_eq=None, params_ineq=(lower, upper)).params
+    return sol.primal[0].reshape(n, n) * scale
+
+
+@register("boxosqp")
+def solve(idle, desired, cost, mask, key, solver: RebalancingSolver):
+    """Integer flow (N, N): BoxOSQP relaxation, ``floor``, then :func:`repair`."""
+    key, repair_key = split_tie_break_key(key)
+    budget = 4000 if solver.iterations is None else solver.iterations
+    plan = _boxosqp_relaxation(idle, desired, cost, mask, budget, solver.tol, key, solver.noise)
+    return repair(jnp.floor(plan + 1e-2), idle, desired, cost, mask, repair_key, solver.repair_rounds)

@@ -1,0 +1,1 @@
+"""Oracles for tests and benchmarks: a NumPy reference simulator solving both LPs with HiGHS."""

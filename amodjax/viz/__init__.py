@@ -1,0 +1,1 @@
+"""Pictures: city maps with flows, KPI panels, learning curves, comparison bars (matplotlib)."""

@@ -1,0 +1,176 @@
+"""A2C: the reference's losses, a learning step, determinism, resume, checkpoints."""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from amodjax.agents import checkpoint
+from amodjax.agents.a2c import A2CConfig, grid_shape, make_train, standardized_returns
+from amodjax.cities.synthetic import grid_city
+from amodjax.cli import evaluate, train
+from amodjax.core.env import AMoDEnv
+
+CITY = grid_city(2, 2, steps=4, vehicles_per_region=5, seed=0)
+TINY = A2CConfig(episodes=8, batch=2, updates_per_call=2)
+
+
+def test_standardized_returns_match_the_reference_formula():
+    rewards = jnp.array([3.0, -1.0, 2.0, 5.0])
+    gamma = 0.97
+    returns = np.zeros(4)
+    acc = 0.0
+    for t in reversed(range(4)):
+        acc = float(rewards[t]) + gamma * acc
+        returns[t] = acc
+    expected = (returns - returns.mean()) / (returns.std(ddof=1) + np.finfo(np.float32).eps)
+    np.testing.assert_allclose(np.asarray(standardized_returns(rewards, gamma)), expected, rtol=1e-5)
+
+
+@pytest.mark.parametrize("network", ["gcn", "mlp", "cnn"])
+def test_one_update_decreases_the_loss_on_a_fixed_batch(network):
+    config = A2CConfig(network=network, batch=4, episodes=4, actor_lr=1e-4, critic_lr=1e-3,
+                       grid_shape=grid_shape(CITY) if network == "cnn" else None)
+    agent, init, _ = make_train(config, AMoDEnv())
+    ts = init(jax.random.key(0), CITY)
+    keys = jax.random.split(jax.random.key(1), 4)
+    obs, actions, rewards, _ = jax.vmap(lambda k: agent.collect(ts.params["actor"], k, CITY))(keys)
+
+    def loss(params):
+        a, c = jax.vmap(lambda o, act, r: agent.losses(params, o, act, r, CITY))(obs, actions, rewards)
+        return float(a.mean()), float(c.mean())
+
+    before = loss(ts.params)
+    grads = jax.grad(lambda p: sum(x.mean() for x in jax.vmap(
+        lambda o, act, r: agent.losses(p, o, act, r, CITY))(obs, actions, rewards)))(ts.params)
+    params = {}
+    for part, opt in (("actor", agent.actor_opt), ("critic", agent.critic_opt)):
+        upd, _ = opt.update(grads[part], opt.init(ts.params[part]), ts.params[part])
+        params[part] = jax.tree.map(lambda p, u: p + u, ts.params[part], upd)
+    # the actor loss is judged with the old critic: its advantages are constants of the update
+    actor_after = loss({"actor": params["actor"], "critic": ts.params["critic"]})[0]
+    critic_after = loss(params)[1]
+    assert actor_after < before[0] and critic_after < before[1]
+
+
+def test_tiny_training_run_is_deterministic():
+    def run():
+        _, init, chunk = make_train(TINY, AMoDEnv())
+        ts, metrics = chunk(init(jax.random.key(3), CITY), CITY)
+        return ts, metrics
+
+    (a, ma), (b, mb) = run(), run()
+    for x, y in zip(jax.tree.leaves(a.params), jax.tree.leaves(b.params), strict=True):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    np.testing.assert_array_equal(np.asarray(ma["reward"]), np.asarray(mb["reward"]))
+
+
+def _train(tmp_path, name, *extra):
+    out = tmp_path / name
+    rc = train.main(["--scenario", "grid2x2", "--steps", "4", "--episodes", "8", "--batch", "2",
+                     "--updates-per-call", "2", "--seed", "5", "--eval-episodes", "2", "--no-progress",
+                     "--out", str(out), *extra])
+    assert rc == 0
+    return out
+
+
+def _log(out):
+    with (out / "log.csv").open() as f:
+        return [{k: v for k, v in row.items() if k != "wall_s"} for row in csv.DictReader(f)]
+
+
+def test_resume_after_an_interruption_reproduces_the_uninterrupted_run(tmp_path):
+    full = _train(tmp_path, "full")
+    part = _train(tmp_path, "part", "--max-updates", "2")
+    assert not (part / "summary.json").exists() and len(_log(part)) == 2
+    _train(tmp_path, "part", "--resume")
+    assert _log(part) == _log(full)
+    target = make_train(TINY, AMoDEnv())[1](jax.random.key(0), CITY)
+    a, _ = checkpoint.load(full / checkpoint.LAST, target)
+    b, _ = checkpoint.load(part / checkpoint.LAST, target)
+    for x, y in zip(jax.tree.leaves((a.params, a.opt_state, a.update)),
+                    jax.tree.leaves((b.params, b.opt_state, b.update)), strict=True):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    summary = json.loads((full / "summary.json").read_text())
+    assert summary["episodes"] == 8 and {"policy", "ed"} <= summary["final_eval"].keys()
+
+
+def test_resume_refuses_a_different_configuration(tmp_path):
+    _train(tmp_path, "run", "--max-updates", "2")
+    out = tmp_path / "run"
+    rc = train.main(["--scenario", "grid2x2", "--steps", "4", "--episodes", "8", "--batch", "4",
+                     "--seed", "5", "--no-progress", "--out", str(out), "--resume"])
+    assert rc == 2
+
+
+def test_checkpoint_round_trip_gives_identical_actions(tmp_path):
+    agent, init, chunk = make_train(TINY, AMoDEnv())
+    ts, _ = chunk(init(jax.random.key(1), CITY), CITY)
+    checkpoint.save(tmp_path / "c.msgpack", ts, {"a2c": TINY.to_dict()})
+    restored, meta = checkpoint.load(tmp_path / "c.msgpack", init(jax.random.key(9), CITY))
+    assert meta["a2c"] == TINY.to_dict()
+    obs, state = AMoDEnv().reset(jax.random.key(2), CITY)
+    for mode in ("mean", "sample"):
+        a = agent.policy(ts.params["actor"], mode)(jax.random.key(4), obs, state, CITY)
+        b = agent.policy(restored.params["actor"], mode)(jax.random.key(4), obs, state, CITY)
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert int(restored.update) == int(ts.update)
+
+
+def test_faithful_mode_is_the_papers_setting():
+    args = train.parse_args(["--faithful"])
+    cfg = train.a2c_config(args, CITY)
+    assert (cfg.batch, cfg.actor_lr, cfg.critic_lr, cfg.episodes, cfg.gamma) == (1, 1e-3, 1e-3, 16_000, 0.97)
+    cfg = train.a2c_config(train.parse_args(["--faithful", "--episodes", "100"]), CITY)
+    assert cfg.episodes == 100 and cfg.batch == 1
+
+
+def test_grid_shape_is_read_from_coordinates():
+    assert grid_shape(grid_city(3, 4, steps=2)) == (3, 4)
+
+
+def test_evaluate_loads_the_trained_checkpoint(tmp_path):
+    run = _train(tmp_path, "run", "--eval-seed", "77")
+    out = tmp_path / "eval.json"
+    assert evaluate.main(["--scenario", "grid2x2", "--steps", "4", "--policy", f"checkpoint:{run}",
+                          "--episodes", "2", "--batch", "2", "--seed", "77", "--out", str(out)]) == 0
+    summary = json.loads((run / "summary.json").read_text())
+    result = json.loads(out.read_text())
+    assert result["reward"]["mean"] == pytest.approx(summary["final_eval"]["policy"]["reward"]["mean"], rel=1e-6)
+
+
+def test_a_checkpoint_refuses_another_environment_naming_the_field(tmp_path):
+    from amodjax.agents.a2c import policy_from_checkpoint
+    from amodjax.core.env import EnvConfig
+
+    run = _train(tmp_path, "run", "--matching-objective", "profit")
+    with pytest.raises(ValueError, match="matching_objective: 'profit' vs 'price'"):
+        policy_from_checkpoint(run, AMoDEnv(), CITY)
+    with pytest.raises(ValueError, match="lookahead: 10 vs 5"):
+        policy_from_checkpoint(run, AMoDEnv(EnvConfig(matching_objective="profit", lookahead=5)), CITY)
+    policy_from_checkpoint(run, AMoDEnv(EnvConfig(matching_objective="profit")), CITY)  # the same: loads
+
+
+def test_a_cnn_checkpoint_refuses_another_grid_with_the_same_size(tmp_path):
+    from amodjax.agents.a2c import policy_from_checkpoint
+
+    run = _train(tmp_path, "cnn", "--network", "cnn", "--eval-episodes", "1")
+    with pytest.raises(ValueError, match="CNN for the \\(2, 2\\) grid"):
+        policy_from_checkpoint(run, AMoDEnv(), grid_city(1, 4, steps=4))
+
+
+def test_seeds_and_cities_are_vmap_axes_of_one_trainer():
+    """make_train's functions take the scenario as an argument: vmap over seeds equals separate runs."""
+    _, init, chunk = make_train(TINY, AMoDEnv())
+    keys = jax.random.split(jax.random.key(0), 2)
+    batched, metrics = jax.vmap(chunk, in_axes=(0, None))(jax.vmap(init, in_axes=(0, None))(keys, CITY), CITY)
+    for i in range(2):
+        single, m = chunk(init(keys[i], CITY), CITY)
+        np.testing.assert_allclose(np.asarray(metrics["reward"][i]), np.asarray(m["reward"]), rtol=1e-5)
+        for x, y in zip(jax.tree.leaves(single.params), jax.tree.leaves(batched.params), strict=True):
+            np.testing.assert_allclose(np.asarray(x), np.asarray(y[i]), rtol=1e-4, atol=1e-6)

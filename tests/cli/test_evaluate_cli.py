@@ -1,0 +1,62 @@
+"""The evaluate.py contract: options, JSON output, batch-size independence, clear errors."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from amodjax.cli import evaluate
+
+ROOT = Path(__file__).resolve().parents[2]
+REQUIRED = {"scenario", "policy", "episodes", "seed", "reward", "served_demand", "rebalancing_cost",
+            "wall_s", "episodes_per_s", "compile_s"}
+
+
+def _run(tmp_path, *extra) -> dict:
+    out = tmp_path / "result.json"
+    rc = evaluate.main(["--scenario", "grid3x3", "--steps", "5", "--out", str(out), *extra])
+    assert rc == 0
+    return json.loads(out.read_text())
+
+
+def test_writes_the_contract_fields(tmp_path):
+    r = _run(tmp_path, "--policy", "ed", "--episodes", "6", "--batch", "4", "--seed", "3")
+    assert REQUIRED <= r.keys()
+    assert r["episodes"] == 6 and r["policy"] == "ed" and r["seed"] == 3
+    assert set(r["reward"]) == {"mean", "std"} and len(r["per_episode"]["reward"]) == 6
+    assert r["rebalancing_cost"]["mean"] > 0
+
+
+def test_results_do_not_depend_on_the_batch_size(tmp_path):
+    a = _run(tmp_path, "--policy", "ed", "--episodes", "5", "--batch", "5")
+    b = _run(tmp_path, "--policy", "ed", "--episodes", "5", "--batch", "2")
+    np.testing.assert_allclose(a["per_episode"]["reward"], b["per_episode"]["reward"], rtol=1e-6)
+
+
+def test_no_rebalancing_costs_nothing(tmp_path):
+    r = _run(tmp_path, "--policy", "none", "--episodes", "3", "--batch", "3")
+    assert r["rebalancing_cost"]["mean"] == 0.0
+
+
+def test_json_scenario_with_reference_knobs(tmp_path, data_dir):
+    out = tmp_path / "b.json"
+    rc = evaluate.main(["--scenario", str(data_dir / "scenario_nyc_brooklyn.json"), "--demand-ratio", "9",
+                        "--json-hr", "19", "--json-tstep", "3", "--beta", "0.5", "--steps", "4",
+                        "--policy", "none", "--episodes", "2", "--batch", "2", "--out", str(out)])
+    assert rc == 0 and json.loads(out.read_text())["episodes"] == 2
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--scenario", "atlantis"], "unknown scenario 'atlantis'"),
+    (["--scenario", "nyc_brooklyn", "--data-dir", "/nonexistent"], "none of ['scenario_nyc_brooklyn.json'] found"),
+    (["--scenario", "grid2x2", "--episodes", "0"], "must be >= 1"),
+])
+def test_bad_options_give_clear_errors(args, message):
+    proc = subprocess.run([sys.executable, str(ROOT / "evaluate.py"), *args], capture_output=True, text=True,
+                          cwd=ROOT, timeout=120)
+    assert proc.returncode == 2 and message in proc.stderr

@@ -1,0 +1,229 @@
+"""The JAX environment: reference semantics, conservation, determinism, tracing, batching."""
+
+from __future__ import annotations
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from amodjax.cities.city_json import load_city
+from amodjax.cities.synthetic import grid_city
+from amodjax.core import env as E
+from amodjax.core.demand import episode_requests
+from amodjax.core.episode import batch_rollout, rollout
+from amodjax.core.scenario import to_numpy
+from amodjax.policies import equal_distribution, no_rebalancing
+from amodjax.solvers import RebalancingSolver
+from amodjax.testing.reference import equal_distribution as ref_ed
+from amodjax.testing.reference import no_rebalancing as ref_none
+from amodjax.testing.reference import run_episode
+
+CITY = grid_city(3, 3, steps=8, vehicles_per_region=6, seed=1)
+
+
+def _matching_only_episode(scenario, demand, config):
+    """Matching and arrivals only (no rebalancing sub-step), fed explicit demand (H, N, N)."""
+
+    def body(state, requests):
+        state = E.matching_step(state, requests, scenario, config)
+        out = (state.served_demand, E.matching_reward(state, config),
+               state.revenue - state.trip_cost, state.idle.sum())
+        return E.arrival_step(state), out
+
+    state = E.initial_state(jax.random.key(0), scenario)
+    return jax.lax.scan(body, state, demand[: scenario.steps])[1]
+
+
+def test_no_rebalancing_reproduces_the_golden_reference_episodes(data_dir):
+    golden = np.load(data_dir / "golden" / "nyc4_noreb.npz")
+    with jax.enable_x64(True):  # the reference computes in float64
+        scenario = load_city(data_dir / "scenario_nyc4x4_reconstructed.json", 0.5, 7, 3, 0.5, 60)
+        run = jax.jit(jax.vmap(lambda d: _matching_only_episode(scenario, d, E.EnvConfig())))
+        served, reward, unclipped, idle = map(np.asarray, run(jnp.asarray(golden["demand"])))
+    assert served.shape == (10, 60)
+    np.testing.assert_allclose(served, golden["step_served"], atol=1e-6, rtol=0)
+    np.testing.assert_allclose(reward, golden["step_pax_reward"], atol=1e-6, rtol=0)
+    np.testing.assert_allclose(unclipped, golden["step_pax_reward_unclipped"], atol=1e-6, rtol=0)
+    np.testing.assert_allclose(idle, golden["step_idle_after_matching"], atol=1e-6, rtol=0)
+
+
+def test_float32_golden_episodes_agree_to_float32_precision(data_dir):
+    golden = np.load(data_dir / "golden" / "nyc4_noreb.npz")
+    scenario = load_city(data_dir / "scenario_nyc4x4_reconstructed.json", 0.5, 7, 3, 0.5, 60)
+    run = jax.jit(jax.vmap(lambda d: _matching_only_episode(scenario, d, E.EnvConfig())))
+    served, reward, _, _ = map(np.asarray, run(jnp.asarray(golden["demand"])))
+    np.testing.assert_array_equal(served, golden["step_served"])
+    np.testing.assert_allclose(reward, golden["step_pax_reward"], rtol=1e-6, atol=1e-3)
+
+
+ADVERSARIAL = {
+    "nan": lambda key, n: jnp.full(n, jnp.nan),
+    "negative": lambda key, n: -jnp.ones(n),
+    "inf": lambda key, n: jnp.zeros(n).at[0].set(jnp.inf),
+    "zeros": lambda key, n: jnp.zeros(n),
+    "huge": lambda key, n: jnp.full(n, 1e30),
+    "one_region": lambda key, n: jnp.zeros(n).at[n - 1].set(1.0),
+    "random": lambda key, n: jax.random.uniform(key, (n,), minval=-1.0, maxval=2.0),
+    "dirichlet": lambda key, n: jax.random.dirichlet(key, jnp.full(n, 0.3)),
+}
+
+
+@pytest.mark.parametrize("kind", sorted(ADVERSARIAL))
+def test_vehicles_are_conserved_under_any_action(kind):
+    make = ADVERSARIAL[kind]
+    env = E.AMoDEnv()
+    n = CITY.num_regions
+    fleet = int(CITY.fleet_size)
+
+    def policy(key, obs, state, scenario):
+        return make(key, n)
+
+    def trajectory(key):
+        reset_key, steps_key = jax.random.split(key)
+        obs, state = env.reset(reset_key, CITY)
+
+        def body(carry, k):
+            obs, state = carry
+            obs, state, reward, done, info = env.step(k, state, policy(k, obs, state, CITY), CITY)
+            return (obs, state), (state.idle, state.in_transit, reward, info["action_sanitised"])
+
+        return jax.lax.scan(body, (obs, state), jax.random.split(steps_key, CITY.steps))[1]
+
+    idle, transit, reward, sanitised = jax.jit(jax.vmap(trajectory))(jax.random.split(jax.random.key(3), 4))
+    assert (np.asarray(idle) >= 0).all() and (np.asarray(transit) >= 0).all()
+    np.testing.assert_array_equal(np.asarray(idle).sum(-1) + np.asarray(transit).sum((-2, -1)), fleet)
+    assert np.isfinite(np.asarray(reward)).all()
+    if kind in ("nan", "negative", "inf", "zeros", "huge", "random"):
+        assert np.asarray(sanitised).all()
+    if kind == "dirichlet":
+        assert not np.asarray(sanitised).any()
+
+
+def test_same_key_same_trajectory_and_different_key_differs():
+    env = E.AMoDEnv()
+    run = jax.jit(lambda k: rollout(env, equal_distribution, k, CITY))
+    a, b = run(jax.random.key(7)), run(jax.random.key(7))
+    c = run(jax.random.key(8))
+    for k in a:
+        np.testing.assert_array_equal(np.asarray(a[k]), np.asarray(b[k]))
+    assert not np.array_equal(np.asarray(a["requests"]), np.asarray(c["requests"]))
+
+
+def test_demand_is_independent_of_the_policy():
+    env = E.AMoDEnv()
+    key = jax.random.key(11)
+    ed = rollout(env, equal_distribution, key, CITY)
+    none = rollout(env, no_rebalancing, key, CITY)
+    np.testing.assert_array_equal(np.asarray(ed["requests"]), np.asarray(none["requests"]))
+    np.testing.assert_array_equal(np.asarray(none["rebalancing_vehicles"]), 0)
+
+
+def test_jit_equals_disable_jit():
+    env = E.AMoDEnv()
+    city = grid_city(2, 2, steps=3, vehicles_per_region=4, seed=2)
+    key = jax.random.key(5)
+    jitted = jax.jit(lambda k: rollout(env, equal_distribution, k, city))(key)
+    with jax.disable_jit():
+        eager = rollout(env, equal_distribution, key, city)
+    for k in jitted:
+        np.testing.assert_allclose(np.asarray(jitted[k]), np.asarray(eager[k]), rtol=1e-6, err_msg=k)
+
+
+def test_reset_and_step_trace_once():
+    env = E.AMoDEnv()
+
+    @jax.jit
+    @chex.assert_max_traces(n=1)
+    def reset(key, scenario):
+        return env.reset(key, scenario)
+
+    @jax.jit
+    @chex.assert_max_traces(n=1)
+    def step(key, state, action, scenario):
+        return env.step(key, state, action, scenario)
+
+    obs, state = reset(jax.random.key(0), CITY)
+    for i in range(4):
+        action = jax.random.dirichlet(jax.random.key(i), jnp.ones(CITY.num_regions))
+        obs, state, *_ = step(jax.random.key(i), state, action, CITY)
+        obs, state = reset(jax.random.key(i + 1), CITY)
+    chex.clear_trace_counter()
+
+
+def test_batch_equals_per_episode():
+    env = E.AMoDEnv()
+    keys = jax.random.split(jax.random.key(2), 3)
+    batch = jax.jit(lambda k: batch_rollout(env, equal_distribution, k, CITY))(keys)
+    single = jax.jit(lambda k: rollout(env, equal_distribution, k, CITY))
+    for b in range(3):
+        one = single(keys[b])
+        for k in one:
+            np.testing.assert_allclose(np.asarray(batch[k][b]), np.asarray(one[k]), rtol=1e-6, err_msg=k)
+
+
+def test_episode_ends_after_T_steps():
+    env = E.AMoDEnv()
+    obs, state = env.reset(jax.random.key(0), CITY)
+    dones = []
+    for i in range(CITY.steps):
+        obs, state, _, done, _ = env.step(jax.random.key(i), state, equal_distribution(None, obs, state, CITY), CITY)
+        dones.append(bool(done))
+    assert dones == [False] * (CITY.steps - 1) + [True]
+    assert obs.shape == (CITY.num_regions, 21)
+
+
+def test_arrival_timing_reference_and_option():
+    """A trip of tau steps dispatched at t is idle for the matching of t + tau + 1 (or t + tau)."""
+    scenario = grid_city(1, 2, steps=6, vehicles_per_region=1, seed=0)
+    tau = int(scenario.trip_time[0, 0, 1])
+    requests = jnp.zeros((2, 2), jnp.int32).at[0, 1].set(1)
+    for delay, back in [(1, tau + 1), (0, tau)]:
+        config = E.EnvConfig(arrival_delay=delay)
+        state = E.matching_step(E.initial_state(jax.random.key(0), scenario), requests, scenario, config)
+        assert int(state.idle[0]) == 0
+        idle_at = []
+        for _ in range(tau + 2):
+            state = E.arrival_step(state)
+            idle_at.append(int(state.idle[1]))
+        assert idle_at.index(2) + 1 == back  # region 1 had one vehicle; the trip adds one
+
+
+def test_unclipped_option_reports_negative_matching_profit():
+    scenario = grid_city(2, 2, steps=4, vehicles_per_region=5, base_fare=0.0, fare_per_step=0.5, seed=0)
+    requests = jnp.ones((4, 4), jnp.int32)
+    state = E.initial_state(jax.random.key(0), scenario)
+    for clip, check in [(True, lambda r: r == 0.0), (False, lambda r: r < 0.0)]:
+        config = E.EnvConfig(clip_matching_reward=clip, matching_objective="price")
+        after = E.matching_step(state, requests, scenario, config)
+        assert check(float(E.matching_reward(after, config)))
+
+
+@pytest.mark.parametrize("policy_name", ["ed", "none"])
+def test_jax_env_agrees_with_numpy_reference_on_kpis(policy_name, data_dir):
+    scenario = load_city(data_dir / "scenario_nyc4x4_reconstructed.json", 0.5, 7, 3, 0.5, 60)
+    scenario = scenario.replace(steps=12)
+    policy, ref_policy = {"ed": (equal_distribution, ref_ed), "none": (no_rebalancing, ref_none)}[policy_name]
+    env = E.AMoDEnv(E.EnvConfig(solver=RebalancingSolver(backend="highs")))
+    key = jax.random.key(4)
+    infos = jax.jit(lambda k: rollout(env, policy, k, scenario))(key)
+    demand = np.asarray(episode_requests(jax.random.split(key)[0], scenario.demand_rate, scenario.poisson_terms))
+    host = dict(to_numpy(scenario), steps=scenario.steps)
+    ref = run_episode(host, demand, ref_policy)
+    for k in ("served_demand", "revenue", "trip_cost", "matching_reward", "rebalancing_cost", "reward"):
+        np.testing.assert_allclose(np.asarray(infos[k]), ref[k], rtol=1e-5, atol=1e-2, err_msg=k)
+    np.testing.assert_array_equal(ref["fleet"], int(scenario.fleet_size))
+
+
+def test_padded_regions_change_nothing():
+    """The same city padded with masked regions: same requests, same trajectory, same KPIs."""
+    from amodjax.core.scenario import pad
+
+    padded = pad(CITY, CITY.num_regions + 3)
+    env = E.AMoDEnv()
+    for policy in (no_rebalancing, equal_distribution):
+        a = jax.jit(lambda k, p=policy: rollout(env, p, k, CITY))(jax.random.key(6))
+        b = jax.jit(lambda k, p=policy: rollout(env, p, k, padded))(jax.random.key(6))
+        for k in ("requests", "served_demand", "revenue", "rebalancing_cost", "reward"):
+            np.testing.assert_allclose(np.asarray(a[k]), np.asarray(b[k]), rtol=1e-5, err_msg=k)

@@ -1,0 +1,140 @@
+"""Scenario loading (reference semantics), validation, presets, sub-graphs, padding."""
+
+from __future__ import annotations
+
+import copy
+import json
+
+import numpy as np
+import pytest
+
+from amodjax.cities.city_json import city_arrays, load_city, read_json
+from amodjax.cities.presets import PRESETS, preset
+from amodjax.core.scenario import ScenarioError, grid_adjacency, pad, select_regions, stack, to_numpy
+
+GOLDEN = {
+    "nyc4_noreb": ("scenario_nyc4x4_reconstructed.json", (0.5, 7, 3, 0.5, 60)),
+    "brooklyn_noreb": ("scenario_nyc_brooklyn.json", (9, 19, 3, 0.5, 20)),
+    "sf_noreb": ("scenario_san_francisco.json", (2, 19, 3, 0.2, 20)),
+}
+STATIC = ("poisson_rate", "price", "demand_time_steps", "reb_time_steps", "acc_init",
+          "beta_per_step", "tf")
+
+
+@pytest.mark.parametrize("golden", sorted(GOLDEN))
+def test_loader_reproduces_golden_static_arrays_exactly(data_dir, golden):
+    file, args = GOLDEN[golden]
+    ref = np.load(data_dir / "golden" / f"{golden}.npz")
+    ours = city_arrays(read_json(data_dir / file), *args)
+    for key in STATIC:
+        assert ours[key].shape == ref[key].shape, key
+        np.testing.assert_array_equal(ours[key], ref[key], err_msg=key)
+
+
+def test_loaded_scenario_has_reference_sizes(data_dir):
+    s = load_city(data_dir / "scenario_nyc_brooklyn.json", 9, 19, 3, 0.5, 20)
+    assert s.num_regions == 14 and s.horizon == 40 and s.steps == 20
+    assert int(s.fleet_size) == 14 * 107
+    # topology_graph is the GCN graph: symmetric, with self-loops
+    a = np.asarray(s.adjacency)
+    assert np.array_equal(a, a.T) and np.all(np.diag(a) == 1) and a.sum() < 14 * 14
+
+
+def test_grid_adjacency_is_8_neighbour_with_self_loops():
+    a = grid_adjacency(4, 4)
+    assert a.sum(1)[0] == 4  # corner: itself + 3
+    assert a.sum(1)[5] == 9  # interior: itself + 8
+    assert np.array_equal(a, a.T)
+
+
+@pytest.fixture(scope="module")
+def brooklyn_json(data_dir):
+    return read_json(data_dir / "scenario_nyc_brooklyn.json")
+
+
+def _broken(doc, mutate):
+    doc = copy.deepcopy(doc)
+    mutate(doc)
+    return doc
+
+
+@pytest.mark.parametrize(
+    "mutate, message",
+    [
+        (lambda d: d.pop("rebTime"), "missing key 'rebTime'"),
+        (lambda d: d["demand"][7].pop("price"), "demand[7]: missing field 'price'"),
+        (lambda d: d["demand"][3].update(demand=-1.0), "demand[3]: negative demand rate"),
+        (lambda d: d["demand"][5].update(price=-2.0), "demand[5]: negative price"),
+        (lambda d: d["demand"][2].update(origin=99), "demand[2]: origin 99 is not a region id"),
+        (lambda d: d["demand"][4].update(travel_time=float("nan")), "demand[4]: field 'travel_time' is not finite"),
+        (lambda d: d["demand"][1].update(demand="lots"), "demand[1]: field 'demand' must be a number"),
+        (lambda d: d["rebTime"][0].update(destination=-1), "rebTime[0]: destination -1 is not a region id"),
+        (lambda d: d.update(totalAcc=[{"hour": 19, "acc": 0}]), "0 per region"),
+        (lambda d: d.update(totalAcc=[{"hour": 3, "acc": 100}]), "no totalAcc record for hour 19"),
+        (lambda d: d.update(rebTime=[r for r in d["rebTime"] if not (r["origin"] == 0 and r["destination"] == 1)]),
+         "no rebTime record for hour 19, origin 0, destination 1"),
+    ],
+)
+def test_malformed_file_names_file_record_and_problem(brooklyn_json, tmp_path, mutate, message):
+    path = tmp_path / "bad.json"
+    path.write_text(json.dumps(_broken(brooklyn_json, mutate)))
+    with pytest.raises(ScenarioError) as err:
+        load_city(path, 9, 19, 3, 0.5, 20)
+    assert "bad.json" in str(err.value) and message in str(err.value)
+
+
+def test_empty_demand_window_is_an_error(data_dir):
+    with pytest.raises(ScenarioError, match="no demand between minute 0"):
+        load_city(data_dir / "scenario_nyc_brooklyn.json", 9, 0, 3, 0.5, 20)
+
+
+def test_unreadable_files_are_errors(tmp_path):
+    with pytest.raises(ScenarioError, match="no such scenario file"):
+        load_city(tmp_path / "missing.json", 1, 0)
+    (tmp_path / "x.json").write_text("{not json")
+    with pytest.raises(ScenarioError, match="not valid JSON"):
+        load_city(tmp_path / "x.json", 1, 0)
+
+
+def test_presets_carry_calibrated_numbers(data_dir):
+    p = PRESETS["nyc_brooklyn"]
+    assert (p.demand_ratio, p.json_hr, p.json_tstep, p.beta, p.steps) == (9, 19, 3, 0.5, 20)
+    n4 = PRESETS["nyc4x4"]
+    assert (n4.demand_ratio, n4.json_hr, n4.json_tstep, n4.beta, n4.steps) == (0.5, 7, 3, 0.5, 60)
+    s = preset("nyc4x4").load(data_dir)  # falls back to the reconstructed stand-in
+    assert s.num_regions == 16 and s.steps == 60
+    assert preset("nyc_brooklyn", steps=10).steps == 10
+    with pytest.raises(ScenarioError, match="unknown city preset 'atlantis'"):
+        preset("atlantis")
+
+
+@pytest.fixture(scope="module")
+def nyc4(data_dir):
+    return load_city(data_dir / "scenario_nyc4x4_reconstructed.json", 0.5, 7, 3, 0.5, 60)
+
+
+def test_select_regions_takes_the_induced_subcity(nyc4):
+    inner = [5, 6, 9, 10]
+    sub = select_regions(nyc4, inner)
+    full, part = to_numpy(nyc4), to_numpy(sub)
+    np.testing.assert_array_equal(part["demand_rate"], full["demand_rate"][:, inner][:, :, inner])
+    np.testing.assert_array_equal(part["rebalancing_time"], full["rebalancing_time"][np.ix_(inner, inner)])
+    np.testing.assert_array_equal(part["adjacency"], full["adjacency"][np.ix_(inner, inner)])
+    with pytest.raises(ScenarioError, match="unknown region 16"):
+        select_regions(nyc4, [0, 16])
+    with pytest.raises(ScenarioError, match="duplicate"):
+        select_regions(nyc4, [1, 1])
+
+
+def test_pad_and_stack_masks_extra_regions(nyc4):
+    sub = select_regions(nyc4, [0, 1, 2])
+    padded = pad(sub, 6)
+    p = to_numpy(padded)
+    assert p["node_mask"].tolist() == [True] * 3 + [False] * 3
+    assert p["demand_rate"][:, 3:].sum() == 0 and p["demand_rate"][:, :, 3:].sum() == 0
+    assert p["initial_idle"][3:].sum() == 0 and p["adjacency"][3:].sum() == 0
+    both = stack([nyc4, sub])
+    assert both.demand_rate.shape == (2, 120, 16, 16)
+    assert np.asarray(both.node_mask).sum(1).tolist() == [16, 3]
+    with pytest.raises(ScenarioError, match="pad"):
+        pad(nyc4, 4)

@@ -1,0 +1,144 @@
+"""The plots render and draw what the data says (counts of nodes, edges, arrows, bars, points)."""
+
+from __future__ import annotations
+
+import csv
+
+import jax
+import matplotlib
+import numpy as np
+import pytest
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+from matplotlib.container import BarContainer  # noqa: E402
+from matplotlib.patches import FancyArrowPatch  # noqa: E402
+
+from amodjax.cities.synthetic import grid_city  # noqa: E402
+from amodjax.core.env import AMoDEnv  # noqa: E402
+from amodjax.core.scenario import pad  # noqa: E402
+from amodjax.policies import equal_distribution  # noqa: E402
+from amodjax.viz import plot  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def city():
+    return grid_city(3, 3, steps=6)
+
+
+@pytest.fixture(scope="module")
+def trace(city):
+    return plot.episode_trace(AMoDEnv(), equal_distribution, jax.random.key(0), city)
+
+
+@pytest.fixture(autouse=True)
+def close_figures():
+    yield
+    plt.close("all")
+
+
+def save(ax, path):
+    ax.figure.savefig(path, dpi=60)
+    assert path.stat().st_size > 2000
+    return path
+
+
+def by_gid(ax, gid):
+    return [a for a in ax.get_children() if a.get_gid() == gid]
+
+
+def test_city_map_draws_regions_edges_and_one_arrow_per_flow(city, trace, tmp_path):
+    t = int(np.argmax(trace["flow"].sum((1, 2))))
+    flow = trace["flow"][t]
+    assert flow.sum() > 0
+    ax = save(plot.city_map(city, idle=trace["idle"][t], flow=flow), tmp_path / "map.png") and plt.gca()
+    (nodes,) = by_gid(ax, "regions")
+    assert len(nodes.get_offsets()) == 9
+    (edges,) = by_gid(ax, "graph_edges")
+    assert len(edges.get_segments()) == 20  # 3x3 king graph: 12 straight + 8 diagonal
+    arrows = [p for p in ax.patches if isinstance(p, FancyArrowPatch)]
+    off_diag = flow * (1 - np.eye(9))
+    assert len(arrows) == np.count_nonzero(off_diag) == len(by_gid(ax, "flow"))
+    widths = {round(a.get_linewidth(), 3) for a in arrows}
+    assert len(widths) == len(set(off_diag[off_diag > 0].tolist()))  # width ~ flow
+    assert len(by_gid(ax, "labels")) == 9
+    assert len(ax.figure.axes) == 2  # the colorbar
+
+
+def test_city_map_skips_padding_and_self_loops(city, tmp_path):
+    padded = pad(city, 12)
+    flow = np.zeros((12, 12))
+    flow[0, 0] = flow[0, 10] = 3  # a self-loop and a flow to a padded region: no arrows
+    flow[1, 2] = 2
+    ax = plot.city_map(padded, flow=flow)
+    save(ax, tmp_path / "padded.png")
+    assert len(by_gid(ax, "regions")[0].get_offsets()) == 9
+    assert len(by_gid(ax, "graph_edges")[0].get_segments()) == 20
+    assert len(by_gid(ax, "flow")) == 1
+
+
+def test_episode_trace_flows_are_the_steps_and_conserve_vehicles(city, trace):
+    # (equal to rollout's infos under the same key by construction; not re-run here: a second compile)
+    assert trace["flow"].shape == (city.steps, 9, 9) and trace["idle"].shape == (city.steps, 9)
+    reb_time = np.asarray(city.rebalancing_time)
+    np.testing.assert_allclose(trace["rebalancing_cost"],
+                               float(city.cost_per_step) * (trace["flow"] * reb_time).sum((1, 2)), rtol=1e-5)
+    np.testing.assert_array_equal(trace["flow"].sum((1, 2)), trace["rebalancing_vehicles"])
+    fleet = int(np.asarray(city.initial_idle).sum())
+    # decision point: after matching, before rebalancing; all vehicles are idle or on the road
+    np.testing.assert_array_equal(trace["idle"].sum(1) + trace["in_transit"], fleet)
+
+
+def test_kpi_panel_one_point_per_step(city, trace, tmp_path):
+    ax = plot.kpi_panel(trace)
+    save(ax, tmp_path / "kpi.png")
+    lines = ax.get_lines() + ax.figure.axes[1].get_lines()
+    assert len(lines) == 5  # served, unserved, rebalancing, idle, in-transit
+    assert all(len(line.get_xdata()) == city.steps for line in lines)
+    unserved = ax.get_lines()[1].get_ydata()
+    np.testing.assert_array_equal(unserved, trace["requests"] - trace["served_demand"])
+    plain = plot.kpi_panel({k: trace[k] for k in ("served_demand", "requests", "rebalancing_vehicles")})
+    assert len(plain.figure.axes) == 1
+
+
+def write_log(path, rows):
+    fields = ["update", "episodes", "wall_s", "reward", "served_demand", "rebalancing_cost",
+              "actor_loss", "critic_loss"]
+    with open(path, "w", newline="") as f:
+        w = csv.DictWriter(f, fields)
+        w.writeheader()
+        for u in range(rows):
+            w.writerow({"update": u + 1, "episodes": 16 * (u + 1), "wall_s": 0.1 * u, "reward": 100 + u,
+                        "served_demand": 50 + u % 3, "rebalancing_cost": 10.0, "actor_loss": 0.0, "critic_loss": 1.0})
+
+
+@pytest.mark.parametrize("x", ["episodes", "wall_s"])
+def test_learning_curves_one_point_per_log_row(tmp_path, x):
+    log = tmp_path / "log.csv"
+    write_log(log, 37)
+    ax = plot.learning_curves(log, x=x)
+    save(ax, tmp_path / "curves.png")
+    lines = [line for a in ax.figure.axes for line in a.get_lines()]
+    assert len(lines) == 6  # raw + smoothed for reward, rebalancing cost, served demand
+    assert all(len(line.get_xdata()) == 37 for line in lines)
+    np.testing.assert_allclose(lines[0].get_xdata(), plot.read_log(log)[x])
+
+
+def test_learning_curves_accepts_rows_and_rejects_unknown_x():
+    rows = [{"episodes": 1, "wall_s": 0, "reward": 1.0}, {"episodes": 2, "wall_s": 1, "reward": 3.0}]
+    ax = plot.learning_curves(rows, window=2)
+    np.testing.assert_allclose(ax.get_lines()[1].get_ydata(), [1.0, 2.0])
+    with pytest.raises(ValueError, match="x must be"):
+        plot.learning_curves(rows, x="updates")
+
+
+def test_comparison_bars_one_bar_per_policy(tmp_path):
+    results = {"ed": {"reward": {"mean": 900.0, "std": 30.0}},
+               "none": {"reward": {"mean": 700.0, "std": 50.0}},
+               "a2c-gcn": {"per_episode": {"reward": np.array([950.0, 1050.0])}}}
+    ax = plot.comparison_bars(results, "reward")
+    save(ax, tmp_path / "bars.png")
+    (bars,) = [c for c in ax.containers if isinstance(c, BarContainer)]
+    assert len(bars) == 3
+    np.testing.assert_allclose([b.get_height() for b in bars], [900, 700, 1000])
+    assert [t.get_text() for t in ax.get_xticklabels()] == list(results)
