@@ -238,3 +238,27 @@ def test_default_accuracy_on_random(n, count):
         check_feasible(flow[b], idle[b], desired[b])
     gaps = relative_gaps(flow, t, optimum)
     assert np.median(gaps) <= 0.002 and gaps.max() <= 0.02, gaps
+
+
+def test_a_new_backend_is_one_registered_function():
+    """A backend registers itself; the environment, the configuration and the CLI then accept its name."""
+    from amodjax import solvers
+    from amodjax.cli.options import add_scenario_args
+
+    @solvers.register("nearest_first")
+    def solve(idle, desired, cost, mask, key, solver):  # everything through the always-feasible repair
+        return repair(jnp.zeros_like(cost), idle, desired, cost, mask, None, solver.repair_rounds)
+
+    try:
+        flow = rebalance(jnp.array([4, 0, 0]), jnp.array([0, 2, 2]), jnp.ones((3, 3)),
+                         solver=RebalancingSolver("nearest_first"))
+        assert np.asarray(flow).sum(0).tolist() == [0, 2, 2]
+        import argparse
+
+        parser = argparse.ArgumentParser()
+        add_scenario_args(parser)
+        assert parser.parse_args(["--solver", "nearest_first"]).solver == "nearest_first"
+    finally:
+        solvers.BACKENDS.pop("nearest_first")
+    with pytest.raises(ValueError, match="unknown rebalancing backend 'nearest_first'"):
+        RebalancingSolver("nearest_first")
