@@ -36,6 +36,9 @@ from amodjax.core.scenario import Scenario
 EPS = float(np.finfo(np.float32).eps)  # the reference's eps in the return standardisation
 
 
+FAITHFUL = dict(batch=1, actor_lr=1e-3, critic_lr=1e-3, episodes=16_000, max_grad_norm=None)
+
+
 @dataclass(frozen=True)
 class A2CConfig:
     """Hyper-parameters of a training run (hashable; saved with every checkpoint).
@@ -71,6 +74,11 @@ class A2CConfig:
             object.__setattr__(self, "grid_shape", tuple(int(x) for x in self.grid_shape))
         if self.network == "cnn" and self.grid_shape is None:
             raise ValueError("network 'cnn' needs grid_shape=(nlat, nlon): it runs on grid cities only")
+
+    @classmethod
+    def faithful(cls, **overrides) -> A2CConfig:
+        """The paper's algorithm exactly: batch 1, Adam 1e-3, 16,000 episodes, no stabilisers."""
+        return cls(**{**FAITHFUL, **overrides})
 
     @property
     def updates(self) -> int:

@@ -68,11 +68,18 @@ def load(path: Path, target) -> tuple[object, dict]:
     return restored, json.loads(raw["meta"])
 
 
-def resolve(path: str | Path) -> Path:
-    """A checkpoint file: ``path`` itself, or the last checkpoint inside a run directory."""
+def resolve(path: str | Path, name: str = BEST) -> Path:
+    """A checkpoint file: ``path`` itself, or checkpoint ``name`` (default: the best) inside a run directory.
+
+    A directory of several seeds' runs (``seed_<s>/``) is ambiguous: the error lists them.
+    """
     path = Path(path)
     if path.is_dir():
-        path = path / LAST
+        seeds = sorted(p.name for p in path.glob("seed_*") if p.is_dir())
+        if not (path / name).exists() and seeds:
+            raise FileNotFoundError(f"{path} holds the runs of several seeds ({', '.join(seeds)}): "
+                                    f"pick one, e.g. {path / seeds[0]}")
+        path = path / name
     if not path.is_file():
         raise FileNotFoundError(f"no checkpoint at {path}")
     return path

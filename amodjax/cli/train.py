@@ -2,13 +2,21 @@
 
     amodjax-train                                     # A2C-GNN on the built-in 4x4 grid city
     amodjax-train --scenario nyc4x4 --data-dir ../shared/data --episodes 16000 --out runs/nyc4
-    amodjax-train --faithful ...                      # the paper's setting: batch 1, lr 1e-3
+    amodjax-train --seeds 5 ...                       # seeds 0-4 trained together in one compiled run
+    amodjax-train --faithful ...                      # the paper's algorithm: batch 1, lr 1e-3, no stabilisers
 
-Writes into --out: ``checkpoint_last.msgpack`` and ``checkpoint_best.msgpack`` (atomic, with the
-configuration), ``log.csv`` (one row per update), ``summary.json`` (timings and a final
-evaluation of the trained policy against equal distribution on held-out demand seeds).
+Writes into --out (with several seeds: into ``--out/seed_<s>/`` each, plus an across-seed
+``summary.json`` in --out): ``checkpoint_last.msgpack`` and ``checkpoint_best.msgpack`` (atomic,
+with the whole configuration), ``log.csv`` (one row per update: reward, losses, gradient norms,
+concentration statistics, entropy, advantage scale, share of sanitised actions),
+``validation.csv`` and ``summary.json`` (timings, the validation history and a final evaluation
+of the best and the last checkpoint against equal distribution on held-out demand seeds).
+
+Model selection: every ``--val-every`` updates the policy's mean action is evaluated on fixed
+validation demand seeds (disjoint from training and from the final evaluation), paired with ED;
+``checkpoint_best`` is the best validated policy, and ``checkpoint:RUN_DIR`` loads it.
 ``--resume`` continues an interrupted run from its last checkpoint exactly as if it had not
-been interrupted.
+been interrupted (log, validations and best checkpoint included).
 """
 
 from __future__ import annotations
@@ -16,13 +24,13 @@ from __future__ import annotations
 import argparse
 import csv
 import json
-import math
 import sys
 import time
 from dataclasses import replace
 from pathlib import Path
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 from tqdm import tqdm
 
@@ -31,14 +39,15 @@ from amodjax.agents.a2c import A2CConfig, grid_shape, make_train
 from amodjax.agents.networks import KINDS
 from amodjax.cli.options import add_scenario_args, env_config_from_args, scenario_from_args
 from amodjax.core.env import AMoDEnv
-from amodjax.core.episode import ACTION_MODES
+from amodjax.core.episode import ACTION_MODES, batch_rollout, episode_keys, episode_totals
 from amodjax.core.scenario import Scenario, ScenarioError
 from amodjax.eval.evaluation import evaluate_policy, summarize
 from amodjax.policies.heuristics import equal_distribution
 
-LOG_FIELDS = ["update", "episodes", "wall_s", "reward", "served_demand", "rebalancing_cost",
-              "actor_loss", "critic_loss"]
-FAITHFUL = dict(batch=1, actor_lr=1e-3, critic_lr=1e-3, episodes=16_000)
+LOG_FIELDS = ["update", "episodes", "wall_s", "reward", "served_demand", "rebalancing_cost", "actor_loss",
+              "critic_loss"]
+VAL_FIELDS = ["update", "episodes", "reward", "ed_reward", "gain_vs_ed_pct"]
+VALIDATIONS_PER_RUN = 20  # default --val-every: about this many validations over a run
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -46,7 +55,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     add_scenario_args(p)
     t = p.add_argument_group("training")
     t.add_argument("--network", choices=KINDS, default=A2CConfig.network)
-    t.add_argument("--episodes", type=int, help=f"training episodes (default {A2CConfig.episodes})")
+    t.add_argument("--episodes", type=int, help=f"training episodes per seed (default {A2CConfig.episodes})")
     t.add_argument("--batch", type=int, help=f"episodes per update (default {A2CConfig.batch})")
     t.add_argument("--lr", type=float, help="learning rate of actor and critic")
     t.add_argument("--actor-lr", type=float)
@@ -55,13 +64,22 @@ def parse_args(argv=None) -> argparse.Namespace:
     t.add_argument("--updates-per-call", type=int, default=A2CConfig.updates_per_call,
                    help="updates per compiled call (one log/checkpoint tick)")
     t.add_argument("--faithful", action="store_true",
-                   help="the paper's setting: batch 1, lr 1e-3, 16000 episodes (explicit options win)")
-    t.add_argument("--seed", type=int, default=0)
+                   help="the paper's algorithm: batch 1, lr 1e-3, 16000 episodes, none of the default's "
+                        "stabilisers (explicit options win)")
+    t.add_argument("--seed", type=int, nargs="+", default=[0],
+                   help="training seed(s); several seeds train together in one compiled, vmapped run")
+    t.add_argument("--seeds", type=int, help="train seeds 0 .. K-1 together (instead of --seed)")
     t.add_argument("--out", type=Path, default=Path("runs/a2c"), help="output directory")
-    t.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint_last.msgpack")
+    t.add_argument("--resume", action="store_true", help="continue from the last checkpoint(s) in OUT")
     t.add_argument("--max-updates", type=int,
                    help="stop (with a checkpoint) after this many updates in this invocation; --resume later")
     t.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bar")
+    v = p.add_argument_group("validation (picks checkpoint_best)")
+    v.add_argument("--val-every", type=int,
+                   help=f"updates between validations, a multiple of --updates-per-call (default: about "
+                        f"{VALIDATIONS_PER_RUN} per run)")
+    v.add_argument("--val-episodes", type=int, default=16, help="validation episodes (fixed demand seeds)")
+    v.add_argument("--val-seed", type=int, default=2_000_000, help="validation demand seeds (not trained on)")
     e = p.add_argument_group("final evaluation")
     e.add_argument("--eval-episodes", type=int, default=50)
     e.add_argument("--eval-seed", type=int, default=1_000_000, help="demand seeds not used in training")
@@ -73,7 +91,7 @@ def parse_args(argv=None) -> argparse.Namespace:
 def a2c_config(args: argparse.Namespace, scenario: Scenario) -> A2CConfig:
     if args.network == "cnn" and grid_shape(scenario) is None:
         raise ValueError(f"--network cnn needs a grid city; {args.scenario} is not one (use gcn or mlp)")
-    base = A2CConfig(**FAITHFUL) if args.faithful else A2CConfig()
+    base = A2CConfig.faithful() if args.faithful else A2CConfig()
     lr = dict(actor_lr=args.lr, critic_lr=args.lr) if args.lr is not None else {}
     explicit = dict(episodes=args.episodes, batch=args.batch, actor_lr=args.actor_lr, critic_lr=args.critic_lr)
     overrides = {**lr, **{k: v for k, v in explicit.items() if v is not None}}
@@ -81,21 +99,81 @@ def a2c_config(args: argparse.Namespace, scenario: Scenario) -> A2CConfig:
                    grid_shape=grid_shape(scenario) if args.network == "cnn" else None, **overrides)
 
 
+def training_seeds(args: argparse.Namespace) -> list[int]:
+    seeds = list(range(args.seeds)) if args.seeds is not None else list(args.seed)
+    if not seeds or (args.seeds is not None and args.seeds < 1):
+        raise ValueError("--seeds must be >= 1")
+    if len(set(seeds)) != len(seeds):
+        raise ValueError(f"--seed lists a seed twice: {seeds}")
+    return seeds
+
+
+def validation_interval(args: argparse.Namespace, config: A2CConfig) -> int:
+    per_call = config.updates_per_call
+    every = args.val_every
+    if every is None:
+        every = per_call * max(1, round(config.updates / VALIDATIONS_PER_RUN / per_call))
+    if every < 1 or every % per_call:
+        raise ValueError(f"--val-every ({every}) must be a positive multiple of --updates-per-call ({per_call})")
+    return every
+
+
 def scenario_meta(args: argparse.Namespace) -> dict:
     keys = ("scenario", "data_dir", "demand_ratio", "json_hr", "json_tstep", "beta", "steps", "city_seed")
     return {k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items() if k in keys}
 
 
-def _read_log(path: Path, upto: int) -> list[dict]:
+def _read_csv(path: Path, upto: int) -> list[dict]:
+    """Rows of a run's CSV up to update ``upto`` (a resumed run drops what its checkpoint had not seen)."""
     if not path.exists():
         return []
     with path.open() as f:
         return [row for row in csv.DictReader(f) if int(row["update"]) <= upto]
 
 
-def _write_log(path: Path, rows: list[dict]) -> None:
-    lines = [",".join(LOG_FIELDS)] + [",".join(str(r[k]) for k in LOG_FIELDS) for r in rows]
+def _write_csv(path: Path, fields: list[str], rows: list[dict]) -> None:
+    lines = [",".join(fields)] + [",".join(str(r[k]) for k in fields) for r in rows]
     checkpoint.atomic_write_text(path, "\n".join(lines) + "\n")
+
+
+def _seed_slice(tree, i: int):
+    return jax.tree.map(lambda x: x[i], tree)
+
+
+def _stack(trees):
+    return jax.tree.map(lambda *xs: jnp.stack(xs), *trees)
+
+
+def make_validator(agent, env: AMoDEnv, scenario: Scenario, episodes: int, seed: int):
+    """``validate(actor_params (S, ...)) -> (S,)`` mean reward of the mean action on fixed demand seeds."""
+    keys = episode_keys(seed, episodes)
+
+    @jax.jit
+    def validate(actor_params):
+        def one(params):
+            return episode_totals(batch_rollout(env, agent.policy(params, "mean"), keys, scenario))["reward"].mean()
+
+        return jax.vmap(one)(actor_params)
+
+    return validate
+
+
+def evaluate_seeds(agent, env: AMoDEnv, scenario: Scenario, actor_params, episodes: int, seed: int, mode: str):
+    """Per-episode KPIs (S, episodes) of each seed's policy on the held-out demand seeds (one compiled call)."""
+    keys = episode_keys(seed, episodes)
+    run = jax.jit(jax.vmap(lambda p: episode_totals(batch_rollout(env, agent.policy(p, mode), keys, scenario))))
+    totals = jax.tree.map(np.asarray, run(actor_params))
+    return [{k: v[i] for k, v in totals.items()} for i in range(len(jax.tree.leaves(actor_params)[0]))]
+
+
+def gain_pct(policy: dict, ed: dict) -> float:
+    return 100 * (policy["reward"]["mean"] - ed["reward"]["mean"]) / abs(ed["reward"]["mean"])
+
+
+def _spread(values: list[float]) -> dict:
+    v = np.asarray(values, float)
+    return {"mean": float(v.mean()), "std": float(v.std(ddof=1)) if v.size > 1 else 0.0,
+            "min": float(v.min()), "max": float(v.max())}
 
 
 def main(argv=None) -> int:
@@ -103,63 +181,99 @@ def main(argv=None) -> int:
     try:
         scenario = scenario_from_args(args)
         config = a2c_config(args, scenario)
+        seeds = training_seeds(args)
+        val_every = validation_interval(args, config)
+        for name in ("val_episodes", "eval_episodes"):
+            if getattr(args, name) < 1:
+                raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
     except (ScenarioError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     env = AMoDEnv(env_config_from_args(args))
     out: Path = args.out
-    out.mkdir(parents=True, exist_ok=True)
-    meta = {"a2c": config.to_dict(), "env": env.config.to_dict(), "scenario": scenario_meta(args),
-            "num_regions": scenario.num_regions, "seed": args.seed}
+    dirs = [out] if len(seeds) == 1 else [out / f"seed_{s}" for s in seeds]
+    base_meta = {"a2c": config.to_dict(), "env": env.config.to_dict(), "scenario": scenario_meta(args),
+                 "num_regions": scenario.num_regions}
 
     agent, init, train_chunk = make_train(config, env)
-    state = init(jax.random.key(args.seed), scenario)
-    log_rows, best, prior_wall = [], -math.inf, 0.0
+    init_seeds = jax.jit(jax.vmap(init, in_axes=(0, None)))
+    chunk_seeds = jax.jit(jax.vmap(train_chunk, in_axes=(0, None, None)), static_argnums=2)
+    validate = make_validator(agent, env, scenario, args.val_episodes, args.val_seed)
+    state = init_seeds(jnp.stack([jax.random.key(s) for s in seeds]), scenario)
+    logs, vals = [[] for _ in seeds], [[] for _ in seeds]
+    best = [{"reward": -np.inf, "update": 0} for _ in seeds]
+    prior_wall = 0.0
     if args.resume:
         try:
-            state, saved = checkpoint.load(checkpoint.resolve(out), state)
-        except FileNotFoundError as e:
+            states, saved = zip(*(checkpoint.load(checkpoint.resolve(d, checkpoint.LAST), _seed_slice(state, i))
+                                  for i, d in enumerate(dirs)), strict=True)
+        except (FileNotFoundError, ValueError) as e:
             print(f"error: cannot resume: {e}", file=sys.stderr)
             return 2
-        if A2CConfig.from_dict(saved["a2c"]) != config or saved["seed"] != args.seed:
-            print("error: --resume with a different configuration than the checkpoint's "
-                  f"({saved['a2c']}, seed {saved['seed']})", file=sys.stderr)
+        for s, meta in zip(seeds, saved, strict=True):
+            if A2CConfig.from_dict(meta["a2c"]) != config or meta["seed"] != s:
+                print(f"error: --resume with a different configuration than the checkpoint's ({meta['a2c']}, "
+                      f"seed {meta['seed']})", file=sys.stderr)
+                return 2
+        if len({int(st.update) for st in states}) != 1:
+            print("error: cannot resume: the seeds' checkpoints are at different updates", file=sys.stderr)
             return 2
-        best, prior_wall = saved.get("best_reward", -math.inf), saved.get("wall_s", 0.0)
-        log_rows = _read_log(out / "log.csv", int(state.update))
-        print(f"resuming from update {int(state.update)} of {config.updates}")
+        state = _stack(states)
+        done = int(states[0].update)
+        prior_wall = saved[0].get("wall_s", 0.0)
+        best = [m["best"] for m in saved]
+        logs = [_read_csv(d / "log.csv", done) for d in dirs]
+        vals = [_read_csv(d / "validation.csv", done) for d in dirs]
+        print(f"resuming from update {done} of {config.updates}")
 
-    done = int(state.update)
+    for d in dirs:
+        d.mkdir(parents=True, exist_ok=True)
+    ed_val = float(episode_totals(jax.jit(lambda k: batch_rollout(env, equal_distribution, k, scenario))(
+        episode_keys(args.val_seed, args.val_episodes)))["reward"].mean())
+    done = int(state.update[0])
     stop_at = config.updates if args.max_updates is None else min(config.updates, done + args.max_updates)
     bar = tqdm(total=config.updates, initial=done, unit="upd", disable=not args.progress, dynamic_ncols=True)
     t_start = time.perf_counter()
     first_call_s = None
     try:
         while done < stop_at:
-            n = min(config.updates_per_call, stop_at - done)
+            n = min(config.updates_per_call, stop_at - done, val_every - done % val_every)
             t0 = time.perf_counter()
-            state, metrics = train_chunk(state, scenario, n)
-            metrics = jax.tree.map(np.asarray, jax.block_until_ready(metrics))
+            state, metrics = chunk_seeds(state, scenario, n)
+            metrics = jax.tree.map(np.asarray, jax.block_until_ready(metrics))  # (S, n) each
             if first_call_s is None:  # includes the compilation
                 first_call_s = time.perf_counter() - t0
             wall = prior_wall + time.perf_counter() - t_start
-            for i in range(n):
-                log_rows.append({"update": done + i + 1, "episodes": (done + i + 1) * config.batch,
-                                 "wall_s": f"{wall:.3f}", **{k: f"{float(metrics[k][i]):.6g}" for k in LOG_FIELDS[3:]}})
+            for i in range(len(seeds)):
+                for j in range(n):
+                    u = done + j + 1
+                    logs[i].append({"update": u, "episodes": u * config.batch, "wall_s": f"{wall:.3f}",
+                                    **{k: f"{float(metrics[k][i, j]):.6g}" for k in LOG_FIELDS[3:]}})
             done += n
-            chunk_reward = float(metrics["reward"].mean())
-            meta_now = {**meta, "wall_s": wall, "best_reward": max(best, chunk_reward)}
-            if chunk_reward > best:
-                best = chunk_reward
-                checkpoint.save(out / checkpoint.BEST, state, meta_now)
-            checkpoint.save(out / checkpoint.LAST, state, meta_now)
-            _write_log(out / "log.csv", log_rows)
+            if done % val_every == 0 or done == config.updates:
+                rewards = np.asarray(validate(state.params["actor"]))
+                for i, d in enumerate(dirs):
+                    r = float(rewards[i])
+                    vals[i].append({"update": done, "episodes": done * config.batch, "reward": f"{r:.6g}",
+                                    "ed_reward": f"{ed_val:.6g}",
+                                    "gain_vs_ed_pct": f"{100 * (r - ed_val) / abs(ed_val):.4g}"})
+                    if r > best[i]["reward"]:
+                        best[i] = {"reward": r, "update": done}
+                        checkpoint.save(d / checkpoint.BEST, _seed_slice(state, i),
+                                        {**base_meta, "seed": seeds[i], "wall_s": wall, "best": best[i]})
+            # the log first, then the checkpoint: a resumed run truncates the log to its checkpoint
+            for i, d in enumerate(dirs):
+                _write_csv(d / "log.csv", LOG_FIELDS, logs[i])
+                _write_csv(d / "validation.csv", VAL_FIELDS, vals[i])
+                checkpoint.save(d / checkpoint.LAST, _seed_slice(state, i),
+                                {**base_meta, "seed": seeds[i], "wall_s": wall, "best": best[i]})
             bar.update(n)
-            bar.set_postfix(reward=f"{chunk_reward:.0f}", served=f"{float(metrics['served_demand'].mean()):.0f}",
+            bar.set_postfix(reward=f"{float(metrics['reward'].mean()):.0f}",
+                            served=f"{float(metrics['served_demand'].mean()):.0f}",
                             reb_cost=f"{float(metrics['rebalancing_cost'].mean()):.0f}")
     except KeyboardInterrupt:
         bar.close()
-        print(f"\ninterrupted after update {done}; resume with --resume (checkpoint in {out})")
+        print(f"\ninterrupted after update {done}; resume with --resume (checkpoints in {out})")
         return 130
     bar.close()
     train_wall = prior_wall + time.perf_counter() - t_start
@@ -167,26 +281,66 @@ def main(argv=None) -> int:
         print(f"stopped after update {done} of {config.updates}; continue with --resume")
         return 0
 
-    trained = agent.policy(state.params["actor"], args.action)
-    eval_batch = min(args.eval_episodes, 50)
-    ours = evaluate_policy(env, trained, scenario, args.eval_episodes, eval_batch, args.eval_seed)
-    ed = evaluate_policy(env, equal_distribution, scenario, args.eval_episodes, eval_batch, args.eval_seed)
-    s_ours, s_ed = summarize(ours["per_episode"]), summarize(ed["per_episode"])
-    gain = 100 * (s_ours["reward"]["mean"] - s_ed["reward"]["mean"]) / abs(s_ed["reward"]["mean"])
-    summary = {
-        "episodes": config.episodes, "updates": config.updates, "wall_s": train_wall,
-        "first_call_s": first_call_s, "episodes_per_s": config.episodes / max(train_wall, 1e-9),
-        "config": meta, "final_eval": {"policy": s_ours, "ed": s_ed, "reward_gain_vs_ed_pct": gain,
-                                       "episodes": args.eval_episodes, "seed": args.eval_seed,
-                                       "action": args.action},
-    }
-    checkpoint.atomic_write_text(out / "summary.json", json.dumps(summary, indent=2))
-    print(f"trained {config.episodes} episodes in {train_wall:.1f} s ({summary['episodes_per_s']:.1f} episodes/s)")
-    print(f"held-out evaluation ({args.eval_episodes} episodes, {args.action} action):")
-    for name, s in (("A2C-" + config.network.upper(), s_ours), ("ED", s_ed)):
-        print(f"  {name:<8} reward {s['reward']['mean']:10.1f}  served {s['served_demand']['mean']:8.1f}"
-              f"  rebalancing cost {s['rebalancing_cost']['mean']:8.1f}")
-    print(f"  reward vs ED: {gain:+.2f}%   (written to {out / 'summary.json'})")
+    best_states = _stack([checkpoint.load(d / checkpoint.BEST, _seed_slice(state, i))[0]
+                          for i, d in enumerate(dirs)])
+    evals = {name: evaluate_seeds(agent, env, scenario, st.params["actor"], args.eval_episodes, args.eval_seed,
+                                  args.action) for name, st in (("best", best_states), ("last", state))}
+    ed = evaluate_policy(env, equal_distribution, scenario, args.eval_episodes, min(args.eval_episodes, 50),
+                         args.eval_seed)
+    s_ed = summarize(ed["per_episode"])
+    summaries = []
+    for i, (s, d) in enumerate(zip(seeds, dirs, strict=True)):
+        s_best, s_last = summarize(evals["best"][i]), summarize(evals["last"][i])
+        history = [(int(r["update"]), float(r["reward"])) for r in vals[i]]
+        summary = {
+            "seed": s, "episodes": config.episodes, "updates": config.updates, "wall_s": train_wall,
+            "seeds_trained_together": len(seeds), "first_call_s": first_call_s,
+            "episodes_per_s": len(seeds) * config.episodes / max(train_wall, 1e-9),
+            "config": {**base_meta, "seed": s},
+            "validation": {"every": val_every, "episodes": args.val_episodes, "seed": args.val_seed, "ed": ed_val,
+                           "best_update": best[i]["update"], "best_reward": best[i]["reward"],
+                           "last_reward": history[-1][1],
+                           "last_within_pct_of_best":
+                               100 * (history[-1][1] - best[i]["reward"]) / abs(best[i]["reward"]),
+                           "history": history},
+            "final_eval": {"policy": s_best, "last": s_last, "ed": s_ed,
+                           "reward_gain_vs_ed_pct": gain_pct(s_best, s_ed),
+                           "last_reward_gain_vs_ed_pct": gain_pct(s_last, s_ed),
+                           "checkpoint": checkpoint.BEST, "episodes": args.eval_episodes, "seed": args.eval_seed,
+                           "action": args.action},
+        }
+        checkpoint.atomic_write_text(d / "summary.json", json.dumps(summary, indent=2))
+        summaries.append(summary)
+    name = "A2C-" + config.network.upper()
+    print(f"trained {len(seeds)} seed(s) x {config.episodes} episodes in {train_wall:.1f} s "
+          f"({summaries[0]['episodes_per_s']:.1f} episodes/s)")
+    print(f"held-out evaluation ({args.eval_episodes} episodes, {args.action} action); ED reward "
+          f"{s_ed['reward']['mean']:.1f}, served {s_ed['served_demand']['mean']:.1f}, "
+          f"rebalancing cost {s_ed['rebalancing_cost']['mean']:.1f}")
+    for sm in summaries:
+        b, la = sm["final_eval"]["policy"], sm["final_eval"]["last"]
+        print(f"  {name} seed {sm['seed']}: best (update {sm['validation']['best_update']}) reward "
+              f"{b['reward']['mean']:.1f} ({sm['final_eval']['reward_gain_vs_ed_pct']:+.2f}% vs ED), served "
+              f"{b['served_demand']['mean']:.1f}, rebalancing cost {b['rebalancing_cost']['mean']:.1f}; last "
+              f"{la['reward']['mean']:.1f} ({sm['final_eval']['last_reward_gain_vs_ed_pct']:+.2f}%)")
+    if len(seeds) > 1:
+        across = {
+            "seeds": seeds, "episodes": config.episodes, "wall_s": train_wall, "runs": [str(d) for d in dirs],
+            "reward_gain_vs_ed_pct": _spread([sm["final_eval"]["reward_gain_vs_ed_pct"] for sm in summaries]),
+            "last_reward_gain_vs_ed_pct": _spread([sm["final_eval"]["last_reward_gain_vs_ed_pct"]
+                                                   for sm in summaries]),
+            "reward": _spread([sm["final_eval"]["policy"]["reward"]["mean"] for sm in summaries]),
+            "ed_reward": s_ed["reward"]["mean"],
+            "last_validation_within_pct_of_best": _spread([sm["validation"]["last_within_pct_of_best"]
+                                                           for sm in summaries]),
+        }
+        checkpoint.atomic_write_text(out / "summary.json", json.dumps(across, indent=2))
+        g = across["reward_gain_vs_ed_pct"]
+        print(f"  across {len(seeds)} seeds: {g['mean']:+.2f}% +- {g['std']:.2f} vs ED (min {g['min']:+.2f}%, "
+              f"max {g['max']:+.2f}%)   (written to {out / 'summary.json'})")
+    else:
+        print(f"  reward vs ED: {summaries[0]['final_eval']['reward_gain_vs_ed_pct']:+.2f}%   "
+              f"(written to {dirs[0] / 'summary.json'})")
     return 0
 
 

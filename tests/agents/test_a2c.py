@@ -174,3 +174,51 @@ def test_seeds_and_cities_are_vmap_axes_of_one_trainer():
         np.testing.assert_allclose(np.asarray(metrics["reward"][i]), np.asarray(m["reward"]), rtol=1e-5)
         for x, y in zip(jax.tree.leaves(single.params), jax.tree.leaves(batched.params), strict=True):
             np.testing.assert_allclose(np.asarray(x), np.asarray(y[i]), rtol=1e-4, atol=1e-6)
+
+
+def _rows(path):
+    with path.open() as f:
+        return list(csv.DictReader(f))
+
+
+def test_several_seeds_train_together_like_separate_runs(tmp_path):
+    """--seed 5 6: one directory per seed, an across-seed summary, and seed 6 as if trained alone."""
+    both = _train(tmp_path, "both", "--seed", "5", "6")
+    alone = _train(tmp_path, "alone", "--seed", "6")
+    assert sorted(p.name for p in both.iterdir()) == ["seed_5", "seed_6", "summary.json"]
+    a, b = _rows(both / "seed_6" / "log.csv"), _rows(alone / "log.csv")
+    assert len(a) == len(b) == 4
+    for x, y in zip(a, b, strict=True):
+        assert float(x["reward"]) == pytest.approx(float(y["reward"]), rel=1e-4)
+    across = json.loads((both / "summary.json").read_text())
+    per_seed = [json.loads((both / f"seed_{s}" / "summary.json").read_text()) for s in (5, 6)]
+    gains = [s["final_eval"]["reward_gain_vs_ed_pct"] for s in per_seed]
+    assert across["seeds"] == [5, 6] and across["reward_gain_vs_ed_pct"]["mean"] == pytest.approx(np.mean(gains))
+    with pytest.raises(FileNotFoundError, match="several seeds"):
+        checkpoint.resolve(both)
+
+
+def test_best_checkpoint_is_the_best_validation_and_survives_resume(tmp_path):
+    """checkpoint_best = the best validated policy, identical after an interruption; checkpoint:DIR loads it."""
+    extra = ["--episodes", "16", "--val-every", "2", "--val-episodes", "2"]
+    full = _train(tmp_path, "full", *extra)
+    part = _train(tmp_path, "part", *extra, "--max-updates", "3")
+    _train(tmp_path, "part", *extra, "--resume")
+    vals = _rows(full / "validation.csv")
+    assert [int(r["update"]) for r in vals] == [2, 4, 6, 8] and vals == _rows(part / "validation.csv")
+    summary = json.loads((full / "summary.json").read_text())
+    best = max(vals, key=lambda r: float(r["reward"]))
+    assert summary["validation"]["best_update"] == int(best["update"])
+    target = make_train(TINY, AMoDEnv())[1](jax.random.key(0), CITY)
+    a, meta = checkpoint.load(full / checkpoint.BEST, target)
+    b, _ = checkpoint.load(part / checkpoint.BEST, target)
+    assert int(a.update) == int(best["update"]) == meta["best"]["update"]
+    for x, y in zip(jax.tree.leaves(a.params), jax.tree.leaves(b.params), strict=True):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    assert checkpoint.resolve(full) == full / checkpoint.BEST
+    assert {"policy", "last", "ed"} <= summary["final_eval"].keys()
+
+
+def test_validation_interval_must_fit_the_chunks(tmp_path):
+    assert train.main(["--scenario", "grid2x2", "--val-every", "3", "--updates-per-call", "2",
+                       "--out", str(tmp_path / "x")]) == 2
