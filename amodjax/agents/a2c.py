@@ -13,7 +13,17 @@ axes: ``jax.vmap(train_chunk, in_axes=(0, None, None))`` trains several seeds on
 The key of update ``u`` is ``fold_in(run_key, u)``, so a run resumed from a checkpoint
 continues exactly as the uninterrupted run would.
 
-Faithful mode (the paper's setting): ``batch=1``, ``actor_lr=critic_lr=1e-3``, 16,000 episodes.
+Stability (``docs/ARCHITECTURE.md`` and ``benchmarks/RESULTS.md`` for the evidence): the paper's
+algorithm at 2 episodes per update collapses on some seeds.  One region's concentration drifts
+below 1, where the Dirichlet score of that region is ~10x noisier than in the healthy regime
+(alpha ~ 100) and feeds the shared GCN weights; below ~0.03 float32 samples underflow to 0, the
+score turns biased and softplus' flat tail makes the floor absorbing (the region never gets
+vehicles back).  The default therefore adds ``min_concentration = 1`` to the actor's output (a
+bounded density, no underflow; a region at the floor still gets a share < 0.1%, i.e. no vehicles,
+so nothing is lost in expressiveness) and halves the learning rate to 5e-4.
+
+Faithful mode (:meth:`A2CConfig.faithful`, the paper's algorithm exactly): ``batch=1``,
+``actor_lr=critic_lr=1e-3``, no concentration floor, no clipping, no entropy bonus, 16,000 episodes.
 """
 
 from __future__ import annotations
@@ -36,7 +46,8 @@ from amodjax.core.scenario import Scenario
 EPS = float(np.finfo(np.float32).eps)  # the reference's eps in the return standardisation
 
 
-FAITHFUL = dict(batch=1, actor_lr=1e-3, critic_lr=1e-3, episodes=16_000, max_grad_norm=None)
+FAITHFUL = dict(batch=1, actor_lr=1e-3, critic_lr=1e-3, episodes=16_000, max_grad_norm=None,
+                min_concentration=0.0, entropy_coef=0.0)
 
 
 @dataclass(frozen=True)
@@ -50,11 +61,13 @@ class A2CConfig:
     network: NetworkKind = "gcn"
     episodes: int = 16_000
     batch: int = 2  # episodes per update (1 = the reference); 2 learns best per second (RESULTS.md)
-    actor_lr: float = 1e-3
-    critic_lr: float = 1e-3
+    actor_lr: float = 5e-4  # the reference: 1e-3 (collapses at batch 2 on some seeds)
+    critic_lr: float = 5e-4
     gamma: float = 0.97
     updates_per_call: int = 50  # updates per compiled call (one progress/log/checkpoint tick)
     max_grad_norm: float | None = None  # the reference does not clip
+    min_concentration: float = 1.0  # added to the actor's softplus output on real regions (the reference: 0)
+    entropy_coef: float = 0.0  # actor loss - entropy_coef * sum_t entropy (the reference: 0)
     grid_shape: tuple[int, int] | None = None
 
     def __post_init__(self):
@@ -70,6 +83,11 @@ class A2CConfig:
         for name in ("actor_lr", "critic_lr"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+        for name in ("min_concentration", "entropy_coef"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if self.max_grad_norm is not None and not self.max_grad_norm > 0:
+            raise ValueError(f"max_grad_norm must be > 0 or None, got {self.max_grad_norm}")
         if self.grid_shape is not None:  # JSON gives a list back
             object.__setattr__(self, "grid_shape", tuple(int(x) for x in self.grid_shape))
         if self.network == "cnn" and self.grid_shape is None:
@@ -147,8 +165,11 @@ class A2C:
                                  grid_shape=self.config.grid_shape)
 
     def concentration(self, actor_params, obs: jax.Array, scenario: Scenario) -> jax.Array:
-        """(N,) Dirichlet concentration at ``obs`` (N, F)."""
-        return self.networks(scenario)[0].apply(actor_params, obs, scenario.adjacency, scenario.node_mask)
+        """(N,) Dirichlet concentration at ``obs`` (N, F): the actor's output + ``min_concentration`` (real regions)."""
+        conc = self.networks(scenario)[0].apply(actor_params, obs, scenario.adjacency, scenario.node_mask)
+        if self.config.min_concentration:
+            conc = jnp.where(scenario.node_mask, conc + self.config.min_concentration, conc)
+        return conc
 
     def value(self, critic_params, obs: jax.Array, scenario: Scenario) -> jax.Array:
         """() state value at ``obs`` (N, F)."""
@@ -182,14 +203,33 @@ class A2C:
 
     def losses(self, params, obs, actions, rewards, scenario: Scenario):
         """Reference A2C losses of one episode (summed over steps)."""
+        actor_loss, critic_loss, _ = self.losses_and_diagnostics(params, obs, actions, rewards, scenario)
+        return actor_loss, critic_loss
+
+    def losses_and_diagnostics(self, params, obs, actions, rewards, scenario: Scenario):
+        """(actor loss, critic loss, per-episode diagnostics) of one episode: obs (T, N, F), actions (T, N)."""
+        mask = scenario.node_mask
         returns = standardized_returns(rewards, self.config.gamma)
-        conc = jax.vmap(lambda o: self.concentration(params["actor"], o, scenario))(obs)
-        log_prob = jax.vmap(lambda c, a: MaskedDirichlet(c, scenario.node_mask).log_prob(a))(conc, actions)
+        conc = jax.vmap(lambda o: self.concentration(params["actor"], o, scenario))(obs)  # (T, N)
+        dist = MaskedDirichlet(conc, mask)
+        log_prob, entropy = dist.log_prob(actions), dist.entropy()  # (T,)
         values = jax.vmap(lambda o: self.value(params["critic"], o, scenario))(obs)
         advantage = jax.lax.stop_gradient(returns - values)
         actor_loss = -(log_prob * advantage).sum()
+        if self.config.entropy_coef:
+            actor_loss = actor_loss - self.config.entropy_coef * entropy.sum()
         critic_loss = optax.huber_loss(values, returns, delta=1.0).sum()  # = smooth L1
-        return actor_loss, critic_loss
+        conc = jax.lax.stop_gradient(conc)
+        diagnostics = {
+            "conc_min": jnp.where(mask, conc, jnp.inf).min(),
+            "conc_max": jnp.where(mask, conc, -jnp.inf).max(),
+            "conc_sum": jnp.where(mask, conc, 0.0).sum(-1).mean(),
+            "entropy": jax.lax.stop_gradient(entropy).mean(),
+            "adv_std": advantage.std(),
+            "adv_absmax": jnp.abs(advantage).max(),
+            "log_prob_min": jax.lax.stop_gradient(log_prob).min(),
+        }
+        return actor_loss, critic_loss, diagnostics
 
     def update(self, ts: TrainState, scenario: Scenario) -> tuple[TrainState, dict]:
         cfg = self.config
@@ -198,11 +238,12 @@ class A2C:
         obs, actions, rewards, info = jax.vmap(lambda k: self.collect(ts.params["actor"], k, scenario))(keys)
 
         def total(params):
-            a, c = jax.vmap(lambda o, act, r: self.losses(params, o, act, r, scenario))(obs, actions, rewards)
-            return a.mean() + c.mean(), (a.mean(), c.mean())
+            a, c, d = jax.vmap(lambda o, act, r: self.losses_and_diagnostics(params, o, act, r, scenario))(
+                obs, actions, rewards)
+            return a.mean() + c.mean(), (a.mean(), c.mean(), d)
 
         # actor and critic parameters are disjoint, so one gradient of the sum gives both
-        grads, (actor_loss, critic_loss) = jax.grad(total, has_aux=True)(ts.params)
+        grads, (actor_loss, critic_loss, diag) = jax.grad(total, has_aux=True)(ts.params)
         new_params, new_opt = {}, {}
         for part, opt in (("actor", self.actor_opt), ("critic", self.critic_opt)):
             upd, new_opt[part] = opt.update(grads[part], ts.opt_state[part], ts.params[part])
@@ -213,6 +254,17 @@ class A2C:
             "rebalancing_cost": info["rebalancing_cost"].sum(1).mean(),
             "actor_loss": actor_loss,
             "critic_loss": critic_loss,
+            # what a collapse shows first (gradient norms before any clipping; over the batch's episodes)
+            "actor_grad_norm": optax.tree.norm(grads["actor"]),
+            "critic_grad_norm": optax.tree.norm(grads["critic"]),
+            "conc_min": diag["conc_min"].min(),
+            "conc_max": diag["conc_max"].max(),
+            "conc_sum": diag["conc_sum"].mean(),
+            "entropy": diag["entropy"].mean(),
+            "adv_std": diag["adv_std"].mean(),
+            "adv_absmax": diag["adv_absmax"].max(),
+            "log_prob_min": diag["log_prob_min"].min(),
+            "sanitised_share": info["action_sanitised"].mean(),
         }
         return ts.replace(params=new_params, opt_state=new_opt, update=ts.update + 1), metrics
 

@@ -45,7 +45,8 @@ from amodjax.eval.evaluation import evaluate_policy, summarize
 from amodjax.policies.heuristics import equal_distribution
 
 LOG_FIELDS = ["update", "episodes", "wall_s", "reward", "served_demand", "rebalancing_cost", "actor_loss",
-              "critic_loss"]
+              "critic_loss", "actor_grad_norm", "critic_grad_norm", "conc_min", "conc_max", "conc_sum", "entropy",
+              "adv_std", "adv_absmax", "log_prob_min", "sanitised_share"]
 VAL_FIELDS = ["update", "episodes", "reward", "ed_reward", "gain_vs_ed_pct"]
 VALIDATIONS_PER_RUN = 20  # default --val-every: about this many validations over a run
 
@@ -61,6 +62,10 @@ def parse_args(argv=None) -> argparse.Namespace:
     t.add_argument("--actor-lr", type=float)
     t.add_argument("--critic-lr", type=float)
     t.add_argument("--gamma", type=float, default=A2CConfig.gamma)
+    t.add_argument("--min-concentration", type=float,
+                   help=f"added to the actor's concentrations (default {A2CConfig.min_concentration}; faithful 0)")
+    t.add_argument("--max-grad-norm", type=float, help="clip each network's global gradient norm (default: no clip)")
+    t.add_argument("--entropy-coef", type=float, help="entropy bonus of the actor loss (default 0)")
     t.add_argument("--updates-per-call", type=int, default=A2CConfig.updates_per_call,
                    help="updates per compiled call (one log/checkpoint tick)")
     t.add_argument("--faithful", action="store_true",
@@ -93,7 +98,9 @@ def a2c_config(args: argparse.Namespace, scenario: Scenario) -> A2CConfig:
         raise ValueError(f"--network cnn needs a grid city; {args.scenario} is not one (use gcn or mlp)")
     base = A2CConfig.faithful() if args.faithful else A2CConfig()
     lr = dict(actor_lr=args.lr, critic_lr=args.lr) if args.lr is not None else {}
-    explicit = dict(episodes=args.episodes, batch=args.batch, actor_lr=args.actor_lr, critic_lr=args.critic_lr)
+    explicit = dict(episodes=args.episodes, batch=args.batch, actor_lr=args.actor_lr, critic_lr=args.critic_lr,
+                    min_concentration=args.min_concentration, max_grad_norm=args.max_grad_norm,
+                    entropy_coef=args.entropy_coef)
     overrides = {**lr, **{k: v for k, v in explicit.items() if v is not None}}
     return replace(base, network=args.network, gamma=args.gamma, updates_per_call=args.updates_per_call,
                    grid_shape=grid_shape(scenario) if args.network == "cnn" else None, **overrides)

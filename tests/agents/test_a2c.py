@@ -98,6 +98,11 @@ def test_resume_after_an_interruption_reproduces_the_uninterrupted_run(tmp_path)
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
     summary = json.loads((full / "summary.json").read_text())
     assert summary["episodes"] == 8 and {"policy", "ed"} <= summary["final_eval"].keys()
+    rows = _log(full)  # the log carries what a collapse shows first
+    for key in ("actor_grad_norm", "critic_grad_norm", "conc_min", "conc_max", "conc_sum", "entropy", "adv_std",
+                "adv_absmax", "log_prob_min", "sanitised_share"):
+        assert all(np.isfinite(float(r[key])) for r in rows), key
+    assert all(float(r["conc_min"]) >= 1.0 for r in rows) and all(float(r["sanitised_share"]) == 0 for r in rows)
 
 
 def test_resume_refuses_a_different_configuration(tmp_path):
@@ -126,6 +131,7 @@ def test_faithful_mode_is_the_papers_setting():
     args = train.parse_args(["--faithful"])
     cfg = train.a2c_config(args, CITY)
     assert (cfg.batch, cfg.actor_lr, cfg.critic_lr, cfg.episodes, cfg.gamma) == (1, 1e-3, 1e-3, 16_000, 0.97)
+    assert (cfg.min_concentration, cfg.max_grad_norm, cfg.entropy_coef) == (0.0, None, 0.0)  # no stabiliser
     cfg = train.a2c_config(train.parse_args(["--faithful", "--episodes", "100"]), CITY)
     assert cfg.episodes == 100 and cfg.batch == 1
 
@@ -222,3 +228,19 @@ def test_best_checkpoint_is_the_best_validation_and_survives_resume(tmp_path):
 def test_validation_interval_must_fit_the_chunks(tmp_path):
     assert train.main(["--scenario", "grid2x2", "--val-every", "3", "--updates-per-call", "2",
                        "--out", str(tmp_path / "x")]) == 2
+
+
+def test_concentration_floor_bounds_the_policy_and_leaves_padding_alone():
+    """The default adds min_concentration to every real region's concentration (faithful: nothing)."""
+    from amodjax.core.scenario import pad
+
+    city = pad(CITY, 6)
+    obs, _ = AMoDEnv().reset(jax.random.key(0), city)
+    for config, floor in ((TINY, 1.0), (A2CConfig.faithful(episodes=8), 0.0)):
+        agent, init, _ = make_train(config, AMoDEnv())
+        params = init(jax.random.key(0), city).params["actor"]
+        raw = agent.networks(city)[0].apply(params, obs, city.adjacency, city.node_mask)
+        conc = np.asarray(agent.concentration(params, obs, city))
+        mask = np.asarray(city.node_mask)
+        np.testing.assert_allclose(conc[mask], np.asarray(raw)[mask] + floor, rtol=1e-6)
+        assert (conc[mask] >= floor).all() and (conc[~mask] == 1.0).all()
