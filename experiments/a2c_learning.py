@@ -1,14 +1,18 @@
-"""Learning results of A2C-GNN, A2C-MLP and A2C-CNN (issue: A2C-GNN), reproducible by one command.
+"""Learning results of A2C-GNN and A2C-MLP over several training seeds, reproducible by one command.
 
-    python experiments/a2c_learning.py [--episodes 16000] [--data-dir ../shared/data] [--runs runs/learning]
+    python experiments/a2c_learning.py [--seeds 5] [--episodes 16000] [--data-dir ../shared/data] [--only NAME ..]
 
-Trains, with the default A2C settings (batch 2, Adam 1e-3), on
-* the NYC 4x4 stand-in (scenario_nyc4x4_reconstructed.json, 0.5 / 7 / 3 / 0.5, T 60): GCN, MLP, CNN;
+Trains, with the default (stable) A2C settings, every run below with seeds 0 .. K-1 together in
+one compiled, vmapped call (``train.py --seeds K``):
+* the NYC 4x4 stand-in (scenario_nyc4x4_reconstructed.json, 0.5 / 7 / 3 / 0.5, T 60): GCN, MLP;
 * nyc_brooklyn (preset parameters, T 20): GCN, MLP;
-each followed by train.py's held-out evaluation (50 episodes, mean action, demand seeds not used
-in training, paired with ED on the same draws).  Writes ``experiments/results/a2c_learning.md``
-(the table), ``a2c_learning.json`` and ``a2c_learning_curves.png`` (reward vs episodes and vs
-seconds), and keeps each run's log and summary under ``experiments/results/a2c/<run>/``.
+and the paper's algorithm (``--faithful``: batch 1, Adam 1e-3, no stabiliser) on NYC 4x4 with the
+same seeds, for comparison (``--only nyc4x4_gcn_faithful``; not in the default list: ~4 min a seed).
+Each seed's default checkpoint (the best validated one) and its last one are evaluated on 50
+held-out demand seeds with the Dirichlet-mean action, paired with ED.  Writes
+``experiments/results/a2c_learning.md`` (the table: means over seeds with their spread),
+``a2c_learning.json`` and ``a2c_learning_curves.png`` (every seed's learning curve, one panel per
+run), and keeps each seed's log, validations and summary under ``experiments/results/a2c/<run>/``.
 """
 
 from __future__ import annotations
@@ -28,20 +32,19 @@ import numpy as np  # noqa: E402
 from amodjax.cli import train  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
-
 RESULTS = ROOT / "experiments" / "results"
-RUNS = [  # name, scenario options, network
-    ("nyc4x4_gcn", ["--scenario", "nyc4x4"], "gcn"),
-    ("nyc4x4_mlp", ["--scenario", "nyc4x4"], "mlp"),
-    ("nyc4x4_cnn", ["--scenario", "nyc4x4"], "cnn"),
-    ("nyc_brooklyn_gcn", ["--scenario", "nyc_brooklyn"], "gcn"),
-    ("nyc_brooklyn_mlp", ["--scenario", "nyc_brooklyn"], "mlp"),  # for the paper table (CNN: grid cities only)
-]
+RUNS = {  # name: (train.py options, in the default list)
+    "nyc4x4_gcn": (["--scenario", "nyc4x4", "--network", "gcn"], True),
+    "nyc_brooklyn_gcn": (["--scenario", "nyc_brooklyn", "--network", "gcn"], True),
+    "nyc4x4_mlp": (["--scenario", "nyc4x4", "--network", "mlp"], True),
+    "nyc_brooklyn_mlp": (["--scenario", "nyc_brooklyn", "--network", "mlp"], True),
+    "nyc4x4_gcn_faithful": (["--scenario", "nyc4x4", "--network", "gcn", "--faithful"], False),
+}
 
 
-def read_log(path: Path) -> dict[str, np.ndarray]:
+def read_csv(path: Path) -> dict[str, np.ndarray]:
     rows = np.genfromtxt(path, delimiter=",", names=True)
-    return {k: np.asarray(rows[k]) for k in rows.dtype.names}
+    return {k: np.atleast_1d(rows[k]) for k in rows.dtype.names}
 
 
 def smooth(y: np.ndarray, window: int) -> np.ndarray:
@@ -49,70 +52,91 @@ def smooth(y: np.ndarray, window: int) -> np.ndarray:
     return np.convolve(y, np.ones(window) / window, mode="valid")
 
 
+def spread(values) -> str:
+    v = np.asarray(values, float)
+    return f"{v.mean():+.2f}% ± {v.std(ddof=1) if v.size > 1 else 0:.2f}"
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--seeds", type=int, default=5)
     p.add_argument("--episodes", type=int, default=16_000)
-    p.add_argument("--batch", type=int, default=2)
-    p.add_argument("--seed", type=int, default=0)
     p.add_argument("--data-dir", type=Path, default=ROOT.parent / "shared" / "data")
     p.add_argument("--runs", type=Path, default=ROOT / "runs" / "learning", help="where checkpoints go")
-    p.add_argument("--only", nargs="*", help="run only these names")
+    p.add_argument("--only", nargs="*", choices=sorted(RUNS), help="run only these (default: the default list)")
     args = p.parse_args()
 
-    for name, scenario, network in RUNS:
-        if args.only and name not in args.only:
+    for name, (options, default) in RUNS.items():
+        if (args.only and name not in args.only) or (not args.only and not default):
             continue
         out = args.runs / name
-        rc = train.main([*scenario, "--data-dir", str(args.data_dir), "--network", network,
-                         "--episodes", str(args.episodes), "--batch", str(args.batch), "--seed", str(args.seed),
-                         "--out", str(out), "--no-progress"])
+        shutil.rmtree(out, ignore_errors=True)
+        rc = train.main([*options, "--data-dir", str(args.data_dir), "--episodes", str(args.episodes),
+                         "--seeds", str(args.seeds), "--out", str(out), "--no-progress"])
         if rc != 0:
             sys.exit(f"training {name} failed ({rc})")
         keep = RESULTS / "a2c" / name
-        keep.mkdir(parents=True, exist_ok=True)
-        for f in ("log.csv", "summary.json"):
-            shutil.copy(out / f, keep / f)
+        shutil.rmtree(keep, ignore_errors=True)
+        for seed_dir in sorted(out.glob("seed_*")):
+            (keep / seed_dir.name).mkdir(parents=True)
+            for f in ("log.csv", "validation.csv", "summary.json"):
+                shutil.copy(seed_dir / f, keep / seed_dir.name / f)
+        shutil.copy(out / "summary.json", keep / "summary.json")
 
     # the table and the curves cover every run kept so far (so --only refreshes one row)
+    kept = [n for n in RUNS if (RESULTS / "a2c" / n / "summary.json").exists()]
     table = []
-    fig, (ax_ep, ax_s) = plt.subplots(1, 2, figsize=(11, 4))
-    for name, _, _ in RUNS:
+    fig, axes = plt.subplots(1, len(kept), figsize=(4.2 * len(kept), 3.8), squeeze=False)
+    for ax, name in zip(axes[0], kept, strict=True):
         keep = RESULTS / "a2c" / name
-        if not (keep / "summary.json").exists():
-            continue
-        s = json.loads((keep / "summary.json").read_text())
-        ev = s["final_eval"]
+        across = json.loads((keep / "summary.json").read_text())
+        seeds = [json.loads((keep / f"seed_{s}" / "summary.json").read_text()) for s in across["seeds"]]
+        ev = [s["final_eval"] for s in seeds]
         table.append({
-            "run": name, "episodes": s["episodes"], "train_s": s["wall_s"],
-            "reward": ev["policy"]["reward"], "ed_reward": ev["ed"]["reward"],
-            "gain_pct": ev["reward_gain_vs_ed_pct"],
-            "served": ev["policy"]["served_demand"]["mean"], "ed_served": ev["ed"]["served_demand"]["mean"],
-            "reb_cost": ev["policy"]["rebalancing_cost"]["mean"], "ed_reb_cost": ev["ed"]["rebalancing_cost"]["mean"],
+            "run": name, "seeds": across["seeds"], "episodes": across["episodes"], "train_s": across["wall_s"],
+            "reward": [e["policy"]["reward"]["mean"] for e in ev], "ed_reward": ev[0]["ed"]["reward"]["mean"],
+            "gain_pct": [e["reward_gain_vs_ed_pct"] for e in ev],
+            "last_gain_pct": [e["last_reward_gain_vs_ed_pct"] for e in ev],
+            "last_val_vs_best_pct": [s["validation"]["last_within_pct_of_best"] for s in seeds],
+            "served": [e["policy"]["served_demand"]["mean"] for e in ev],
+            "ed_served": ev[0]["ed"]["served_demand"]["mean"],
+            "reb_cost": [e["policy"]["rebalancing_cost"]["mean"] for e in ev],
+            "ed_reb_cost": ev[0]["ed"]["rebalancing_cost"]["mean"],
         })
-        log = read_log(keep / "log.csv")
-        window = max(1, len(log["reward"]) // 50)
-        ax_ep.plot(log["episodes"][window - 1:], smooth(log["reward"], window), label=name)
-        ax_s.plot(log["wall_s"][window - 1:], smooth(log["reward"], window), label=name)
-
-    for ax, xlabel in ((ax_ep, "training episodes"), (ax_s, "wall-clock seconds (2-core CPU)")):
-        ax.set_xlabel(xlabel)
-        ax.set_ylabel("episode reward (sampled actions, smoothed)")
+        for s in across["seeds"]:
+            log = read_csv(keep / f"seed_{s}" / "log.csv")
+            window = max(1, len(log["reward"]) // 80)
+            ax.plot(log["episodes"][window - 1:], smooth(log["reward"], window), lw=1, label=f"seed {s}")
+        ax.axhline(ev[0]["ed"]["reward"]["mean"], color="k", ls="--", lw=1, label="ED (held-out)")
+        ax.set_title(f"{name} ({len(across['seeds'])} seeds, {across['wall_s']:.0f} s)", fontsize=9)
+        ax.set_xlabel("training episodes per seed")
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=8)
+        ax.legend(fontsize=7)
+    axes[0][0].set_ylabel("episode reward (sampled actions, smoothed)")
     fig.tight_layout()
     RESULTS.mkdir(parents=True, exist_ok=True)
     fig.savefig(RESULTS / "a2c_learning_curves.png", dpi=110)
 
-    lines = ["| run | episodes | train s | reward (mean ± std) | ED reward | vs ED | served | ED served | "
-             "rebalancing cost | ED rebalancing cost |", "|" + "---|" * 10]
+    lines = ["| run | seeds | episodes per seed | train s (all seeds) | reward, mean over seeds | ED reward | "
+             "vs ED (best ckpt), mean ± std | min over seeds | vs ED (last ckpt) | last validation vs best | "
+             "served (ED) | rebalancing cost (ED) |", "|" + "---|" * 12]
     for r in table:
-        lines.append(f"| {r['run']} | {r['episodes']} | {r['train_s']:.0f} | {r['reward']['mean']:.0f} ± "
-                     f"{r['reward']['std']:.0f} | {r['ed_reward']['mean']:.0f} | {r['gain_pct']:+.2f}% | "
-                     f"{r['served']:.0f} | {r['ed_served']:.0f} | {r['reb_cost']:.0f} | {r['ed_reb_cost']:.0f} |")
-    text = "\n".join(lines)
+        lines.append(
+            f"| {r['run']} | {len(r['seeds'])} | {r['episodes']} | {r['train_s']:.0f} | "
+            f"{np.mean(r['reward']):.0f} | "
+            f"{r['ed_reward']:.0f} | {spread(r['gain_pct'])} | {min(r['gain_pct']):+.2f}% | "
+            f"{spread(r['last_gain_pct'])} | {min(r['last_val_vs_best_pct']):+.2f}% (worst seed) | "
+            f"{np.mean(r['served']):.0f} ({r['ed_served']:.0f}) | {np.mean(r['reb_cost']):.0f} ({r['ed_reb_cost']:.0f}) |")
+    per_seed = ["", "Per seed (vs ED, best checkpoint / last checkpoint):", ""]
+    for r in table:
+        cells = ", ".join(f"{s}: {g:+.1f}% / {gl:+.1f}%" for s, g, gl in zip(r["seeds"], r["gain_pct"],
+                                                                            r["last_gain_pct"], strict=True))
+        per_seed.append(f"* {r['run']}: {cells}")
+    text = "\n".join(lines + per_seed)
     (RESULTS / "a2c_learning.md").write_text(
         "Made by `python experiments/a2c_learning.py` (held-out evaluation: 50 episodes, Dirichlet-mean "
-        "actions, paired with ED on the same demand draws).\n\n" + text + "\n")
+        "actions, paired with ED on the same demand draws; std = across training seeds; 'last validation vs best' "
+        "= the final validation reward relative to the seed's best, worst seed).\n\n" + text + "\n")
     (RESULTS / "a2c_learning.json").write_text(json.dumps(table, indent=2))
     print(text)
 

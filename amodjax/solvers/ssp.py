@@ -1,7 +1,8 @@
 """``ssp`` (the default backend): exact successive shortest paths on the transportation problem.
 
 Start from ``x_ii = min(idle_i, desired_i)`` (optimal for its flow value, zero potentials),
-then a fixed budget of augmentations (default ``N + N // 2``), each along a shortest
+then at most a fixed budget of augmentations (default ``N + N // 2``; the loop stops as soon as
+every deficit is met, which under ``vmap`` means when the batch's last instance is done), each along a shortest
 residual path from a region with spare vehicles to the nearest region with a deficit,
 found by ``rounds`` dense Bellman-Ford rounds (row -> column -> row) and applied with a
 scatter-add.  Integral, no rounding; any deficit left when the budget runs out is filled
@@ -96,10 +97,19 @@ def _ssp_flow(idle, desired, cost, mask, iterations, rounds):
     stay = jnp.minimum(idle, desired)
     x = jnp.where(eye, stay[:, None], 0).astype(jnp.int32)
 
-    def body(_, carry):
-        return _augment(*carry, cost, rounds)
+    # At most `iterations` augmentations; stop early once every deficit is met or an augmentation
+    # found no path (later ones would be no-ops too), so the flow equals the fixed-budget one.
+    def more(carry):
+        k, _, _, deficit, moved = carry
+        return (k < iterations) & moved & jnp.any(deficit > 0)
 
-    x, _, _ = jax.lax.fori_loop(0, iterations, body, (x, idle - stay, desired - stay))
+    def body(carry):
+        k, x, spare, deficit, _ = carry
+        x, spare, new_deficit = _augment(x, spare, deficit, cost, rounds)
+        return k + 1, x, spare, new_deficit, jnp.any(new_deficit != deficit)
+
+    carry = (jnp.int32(0), x, idle - stay, desired - stay, jnp.bool_(True))
+    _, x, _, _, _ = jax.lax.while_loop(more, body, carry)
     return jnp.where(eye, 0, x)
 
 
