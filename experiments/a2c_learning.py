@@ -126,7 +126,8 @@ def main() -> None:
             f"{np.mean(r['reward']):.0f} | "
             f"{r['ed_reward']:.0f} | {spread(r['gain_pct'])} | {min(r['gain_pct']):+.2f}% | "
             f"{spread(r['last_gain_pct'])} | {min(r['last_val_vs_best_pct']):+.2f}% (worst seed) | "
-            f"{np.mean(r['served']):.0f} ({r['ed_served']:.0f}) | {np.mean(r['reb_cost']):.0f} ({r['ed_reb_cost']:.0f}) |")
+            f"{np.mean(r['served']):.0f} ({r['ed_served']:.0f}) | "
+            f"{np.mean(r['reb_cost']):.0f} ({r['ed_reb_cost']:.0f}) |")
     per_seed = ["", "Per seed (vs ED, best checkpoint / last checkpoint):", ""]
     for r in table:
         cells = ", ".join(f"{s}: {g:+.1f}% / {gl:+.1f}%" for s, g, gl in zip(r["seeds"], r["gain_pct"],

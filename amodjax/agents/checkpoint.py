@@ -10,34 +10,14 @@ while saving leaves the previous checkpoint intact.
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from pathlib import Path
 
 import jax
 from flax import serialization
 
+from amodjax.io import atomic_write_bytes
+
 LAST, BEST = "checkpoint_last.msgpack", "checkpoint_best.msgpack"
-
-
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
-def atomic_write_text(path: Path, text: str) -> None:
-    atomic_write_bytes(path, text.encode())
 
 
 def _is_key(x) -> bool:
@@ -56,16 +36,28 @@ def save(path: Path, train_state, meta: dict) -> None:
 
 
 def load_meta(path: Path) -> dict:
-    return json.loads(_read(path)["meta"])
+    return _read(path)[1]
 
 
 def load(path: Path, target) -> tuple[object, dict]:
-    """Restore a checkpoint into the structure of ``target`` (a freshly initialised state)."""
-    raw = _read(path)
-    restored = serialization.from_state_dict(_keys_to_data(target), raw["state"])
-    restored = jax.tree.map(lambda t, r: jax.random.wrap_key_data(r) if _is_key(t) else jax.numpy.asarray(r),
-                            target, restored)  # PRNG keys back where the target has them
-    return restored, json.loads(raw["meta"])
+    """Restore a checkpoint into the structure of ``target`` (a freshly initialised state).
+
+    Raises ``ValueError`` naming the file when its arrays do not fit ``target`` (another network).
+    """
+    state, meta = _read(path)
+    try:
+        restored = serialization.from_state_dict(_keys_to_data(target), state)
+        restored = jax.tree.map(lambda t, r: jax.random.wrap_key_data(r) if _is_key(t) else jax.numpy.asarray(r),
+                                target, restored)  # PRNG keys back where the target has them
+        shapes = [(a.shape, b.shape) for a, b in zip(jax.tree.leaves(_keys_to_data(target)),
+                                                      jax.tree.leaves(_keys_to_data(restored)), strict=True)]
+    except (KeyError, TypeError, ValueError) as e:
+        raise ValueError(f"{path}: its parameters do not fit this network ({type(e).__name__}: {e})") from None
+    bad = [(a, b) for a, b in shapes if a != b]
+    if bad:
+        raise ValueError(f"{path}: its parameters do not fit this network (shape {bad[0][1]} where {bad[0][0]} "
+                         "is needed)")
+    return restored, meta
 
 
 def resolve(path: str | Path, name: str = BEST) -> Path:
@@ -85,6 +77,13 @@ def resolve(path: str | Path, name: str = BEST) -> Path:
     return path
 
 
-def _read(path: Path) -> dict:
+def _read(path: Path) -> tuple[dict, dict]:
+    """(state dict, metadata) of a checkpoint file; ``ValueError`` naming the file if it is not one."""
     with open(path, "rb") as f:
-        return serialization.msgpack_restore(f.read())
+        blob = f.read()
+    try:
+        raw = serialization.msgpack_restore(blob)
+        return raw["state"], json.loads(raw["meta"])
+    except Exception as e:  # truncated, random bytes, another msgpack file: all mean "not a checkpoint"
+        raise ValueError(f"{path}: not a readable amodjax checkpoint (truncated or corrupt? "
+                         f"{type(e).__name__})") from None

@@ -41,6 +41,15 @@ def load_scenario(
     :func:`default_data_dir`) holds the presets' files.  Raises :class:`ScenarioError` naming the
     problem for an unknown or malformed scenario.
     """
+    json_knobs = {"demand_ratio": demand_ratio, "json_hr": json_hr, "json_tstep": json_tstep}
+    synthetic = GRID.match(name) or STAR.match(name)
+    if synthetic:  # options that have no meaning for a synthetic city are refused, not ignored
+        given = [k for k, v in json_knobs.items() if v is not None] + (["beta"] if STAR.match(name) and beta is not None
+                                                                        else [])
+        if given:
+            kind = "grid" if GRID.match(name) else "star"
+            raise ScenarioError(f"{', '.join(given)} (--{given[0].replace('_', '-')}) has no meaning for the synthetic "
+                                f"{kind} city '{name}': it applies to JSON cities and presets")
     if m := GRID.match(name):
         overrides = {k: v for k, v in (("steps", steps), ("beta", beta)) if v is not None}
         return grid_city(int(m[1]), int(m[2]), seed=city_seed, **overrides)

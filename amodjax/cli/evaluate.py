@@ -24,7 +24,8 @@ from amodjax.core.env import AMoDEnv
 from amodjax.core.episode import ACTION_MODES
 from amodjax.core.scenario import ScenarioError
 from amodjax.eval.evaluation import summarize
-from amodjax.eval.tables import format_run, format_table, write_csv
+from amodjax.eval.tables import csv_text, format_run, format_table
+from amodjax.io import atomic_write_text, check_writable
 from amodjax.policies import registry
 
 
@@ -68,13 +69,16 @@ def parse_args(argv=None) -> argparse.Namespace:
 def main(argv=None) -> int:
     args = parse_args(argv)
     env = AMoDEnv(env_config_from_args(args))
+    try:  # every scenario and output path is checked before the first episode
+        scenarios = {name: scenario_from_args(args, name) for name in args.scenario}
+        for path, what in ((args.out, "--out"), (args.table, "--table"), (args.csv, "--csv")):
+            if path is not None:
+                check_writable(path, what)
+    except (ScenarioError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     results, t0 = [], time.perf_counter()
-    for name in args.scenario:
-        try:
-            scenario = scenario_from_args(args, name)
-        except ScenarioError as e:
-            print(f"error: {e}", file=sys.stderr)
-            return 2
+    for name, scenario in scenarios.items():
         context = registry.PolicyContext(env, scenario, args.action)
         for policy in args.policy:
             try:
@@ -84,7 +88,7 @@ def main(argv=None) -> int:
                 return 2
             result = {
                 "scenario": name, "policy": policy, "episodes": args.episodes, "seed": args.seed,
-                "batch": args.batch, "solver": args.solver, "steps": scenario.steps, "action": args.action,
+                "batch": run["batch"], "solver": args.solver, "steps": scenario.steps, "action": args.action,
                 **summarize(run["per_episode"]),
                 "wall_s": run["wall_s"], "compile_s": run["compile_s"], "episodes_per_s": run["episodes_per_s"],
                 "per_episode": {k: v.tolist() for k, v in run["per_episode"].items()},
@@ -96,14 +100,12 @@ def main(argv=None) -> int:
     if len(results) > 1:
         print(f"\n{table}\n\nsweep wall-clock {sweep_s:.1f} s (compilation included)")
     if args.out:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
         doc = results[0] if len(results) == 1 else {"results": results, "table": table, "sweep_s": sweep_s}
-        args.out.write_text(json.dumps(doc, indent=2))
+        atomic_write_text(args.out, json.dumps(doc, indent=2))
     if args.table:
-        args.table.parent.mkdir(parents=True, exist_ok=True)
-        args.table.write_text(table + "\n")
+        atomic_write_text(args.table, table + "\n")
     if args.csv:
-        write_csv(args.csv, results)
+        atomic_write_text(args.csv, csv_text(results))
     return 0
 
 

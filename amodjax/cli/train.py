@@ -42,6 +42,7 @@ from amodjax.core.env import AMoDEnv
 from amodjax.core.episode import ACTION_MODES, batch_rollout, episode_keys, episode_totals
 from amodjax.core.scenario import Scenario, ScenarioError
 from amodjax.eval.evaluation import evaluate_policy, summarize
+from amodjax.io import atomic_write_text
 from amodjax.policies.heuristics import equal_distribution
 
 LOG_FIELDS = ["update", "episodes", "wall_s", "reward", "served_demand", "rebalancing_cost", "actor_loss",
@@ -76,6 +77,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     t.add_argument("--seeds", type=int, help="train seeds 0 .. K-1 together (instead of --seed)")
     t.add_argument("--out", type=Path, default=Path("runs/a2c"), help="output directory")
     t.add_argument("--resume", action="store_true", help="continue from the last checkpoint(s) in OUT")
+    t.add_argument("--overwrite", action="store_true", help="start afresh in an OUT that holds a run (deletes it)")
     t.add_argument("--max-updates", type=int,
                    help="stop (with a checkpoint) after this many updates in this invocation; --resume later")
     t.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bar")
@@ -140,7 +142,23 @@ def _read_csv(path: Path, upto: int) -> list[dict]:
 
 def _write_csv(path: Path, fields: list[str], rows: list[dict]) -> None:
     lines = [",".join(fields)] + [",".join(str(r[k]) for k in fields) for r in rows]
-    checkpoint.atomic_write_text(path, "\n".join(lines) + "\n")
+    atomic_write_text(path, "\n".join(lines) + "\n")
+
+
+RUN_FILES = (checkpoint.LAST, checkpoint.BEST, "log.csv", "validation.csv", "summary.json")
+
+
+def _flatten(d: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        out.update(_flatten(v, f"{prefix}{k}.") if isinstance(v, dict) else {f"{prefix}{k}": v})
+    return out
+
+
+def config_differences(saved: dict, current: dict) -> list[str]:
+    """``field: saved vs current`` for every configuration field (flattened) that differs."""
+    a, b = _flatten(json.loads(json.dumps(saved))), _flatten(json.loads(json.dumps(current)))
+    return [f"{k}: {a.get(k)!r} vs {b.get(k)!r}" for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)]
 
 
 def _seed_slice(tree, i: int):
@@ -190,6 +208,8 @@ def main(argv=None) -> int:
         config = a2c_config(args, scenario)
         seeds = training_seeds(args)
         val_every = validation_interval(args, config)
+        if args.out.exists() and not args.out.is_dir():
+            raise ValueError(f"--out {args.out} is a file; it must be a directory (new or holding a run)")
         for name in ("val_episodes", "eval_episodes"):
             if getattr(args, name) < 1:
                 raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
@@ -200,7 +220,19 @@ def main(argv=None) -> int:
     out: Path = args.out
     dirs = [out] if len(seeds) == 1 else [out / f"seed_{s}" for s in seeds]
     base_meta = {"a2c": config.to_dict(), "env": env.config.to_dict(), "scenario": scenario_meta(args),
-                 "num_regions": scenario.num_regions}
+                 "num_regions": scenario.num_regions,
+                 "validation": {"every": val_every, "episodes": args.val_episodes, "seed": args.val_seed}}
+    existing = [d / f for d in [out, *dirs] for f in RUN_FILES if (d / f).exists()]
+    if args.resume and args.overwrite:
+        print("error: --resume and --overwrite exclude each other", file=sys.stderr)
+        return 2
+    if existing and not args.resume:
+        if not args.overwrite:
+            print(f"error: {out} already holds a run ({existing[0].name}, ...): --resume to continue it, "
+                  "--overwrite to start afresh, or another --out", file=sys.stderr)
+            return 2
+        for f in existing:
+            f.unlink()
 
     agent, init, train_chunk = make_train(config, env)
     init_seeds = jax.jit(jax.vmap(init, in_axes=(0, None)))
@@ -212,16 +244,22 @@ def main(argv=None) -> int:
     prior_wall = 0.0
     if args.resume:
         try:
-            states, saved = zip(*(checkpoint.load(checkpoint.resolve(d, checkpoint.LAST), _seed_slice(state, i))
-                                  for i, d in enumerate(dirs)), strict=True)
+            saved = [checkpoint.load_meta(checkpoint.resolve(d, checkpoint.LAST)) for d in dirs]
         except (FileNotFoundError, ValueError) as e:
             print(f"error: cannot resume: {e}", file=sys.stderr)
             return 2
-        for s, meta in zip(seeds, saved, strict=True):
-            if A2CConfig.from_dict(meta["a2c"]) != config or meta["seed"] != s:
-                print(f"error: --resume with a different configuration than the checkpoint's ({meta['a2c']}, "
-                      f"seed {meta['seed']})", file=sys.stderr)
+        for s, d, meta in zip(seeds, dirs, saved, strict=True):
+            keep = {k: meta.get(k) for k in (*base_meta, "seed")}
+            diff = config_differences(keep, {**base_meta, "seed": s})
+            if diff:
+                print(f"error: --resume with a different configuration than {d / checkpoint.LAST} "
+                      f"(checkpoint vs now): {'; '.join(diff)}", file=sys.stderr)
                 return 2
+        try:
+            states = [checkpoint.load(d / checkpoint.LAST, _seed_slice(state, i))[0] for i, d in enumerate(dirs)]
+        except ValueError as e:
+            print(f"error: cannot resume: {e}", file=sys.stderr)
+            return 2
         if len({int(st.update) for st in states}) != 1:
             print("error: cannot resume: the seeds' checkpoints are at different updates", file=sys.stderr)
             return 2
@@ -316,7 +354,7 @@ def main(argv=None) -> int:
                            "checkpoint": checkpoint.BEST, "episodes": args.eval_episodes, "seed": args.eval_seed,
                            "action": args.action},
         }
-        checkpoint.atomic_write_text(d / "summary.json", json.dumps(summary, indent=2))
+        atomic_write_text(d / "summary.json", json.dumps(summary, indent=2))
         summaries.append(summary)
     name = "A2C-" + config.network.upper()
     print(f"trained {len(seeds)} seed(s) x {config.episodes} episodes in {train_wall:.1f} s "
@@ -341,7 +379,7 @@ def main(argv=None) -> int:
             "last_validation_within_pct_of_best": _spread([sm["validation"]["last_within_pct_of_best"]
                                                            for sm in summaries]),
         }
-        checkpoint.atomic_write_text(out / "summary.json", json.dumps(across, indent=2))
+        atomic_write_text(out / "summary.json", json.dumps(across, indent=2))
         g = across["reward_gain_vs_ed_pct"]
         print(f"  across {len(seeds)} seeds: {g['mean']:+.2f}% +- {g['std']:.2f} vs ED (min {g['min']:+.2f}%, "
               f"max {g['max']:+.2f}%)   (written to {out / 'summary.json'})")

@@ -246,6 +246,9 @@ class AMoDEnv:
 
     def step_with_flow(self, key: jax.Array, state: EnvState, action: jax.Array, scenario: Scenario):
         """:meth:`step` that also returns the rebalancing flow (N, N) it applied."""
+        if jnp.shape(action) != (scenario.num_regions,):  # at trace time: never broadcast a wrong shape
+            raise ValueError(f"action must have shape ({scenario.num_regions},), one share per region; "
+                             f"got shape {jnp.shape(action)}")
         config = self.config
         state_after_matching = state
         state, flow = rebalancing_step(key, state, action, scenario, config)

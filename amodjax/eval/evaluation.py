@@ -65,6 +65,7 @@ def evaluate_policy(
         "compile_s": compile_s,
         "wall_s": wall_s,
         "episodes_per_s": episodes / wall_s,
+        "batch": batch,  # the batch used (capped at episodes, rounded up to the device count)
     }
 
 

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import csv
-from pathlib import Path
+import io
 
 TABLE_KPIS = ("reward", "served_demand", "rebalancing_cost")
 
@@ -39,15 +39,16 @@ def format_table(results: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def write_csv(path: Path, results: list[dict]) -> None:
+def csv_text(results: list[dict]) -> str:
+    """One CSV row per (scenario, policy): KPI means and stds, % vs the oracle, timings."""
     oracle = oracle_of(results)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with path.open("w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(["scenario", "policy", "episodes", *[f"{k}_{s}" for k in TABLE_KPIS for s in ("mean", "std")],
-                    "reward_vs_oracle_pct", "wall_s", "compile_s"])
-        for r in results:
-            ref = oracle.get(r["scenario"])
-            dev = 100 * (r["reward"]["mean"] - ref) / abs(ref) if ref else ""
-            w.writerow([r["scenario"], r["policy"], r["episodes"],
-                        *[r[k][s] for k in TABLE_KPIS for s in ("mean", "std")], dev, r["wall_s"], r["compile_s"]])
+    f = io.StringIO(newline="")
+    w = csv.writer(f)
+    w.writerow(["scenario", "policy", "episodes", *[f"{k}_{s}" for k in TABLE_KPIS for s in ("mean", "std")],
+                "reward_vs_oracle_pct", "wall_s", "compile_s"])
+    for r in results:
+        ref = oracle.get(r["scenario"])
+        dev = 100 * (r["reward"]["mean"] - ref) / abs(ref) if ref else ""
+        w.writerow([r["scenario"], r["policy"], r["episodes"],
+                    *[r[k][s] for k in TABLE_KPIS for s in ("mean", "std")], dev, r["wall_s"], r["compile_s"]])
+    return f.getvalue()

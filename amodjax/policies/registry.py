@@ -85,5 +85,6 @@ def evaluate(name: str, context: PolicyContext, episodes: int, batch: int, seed:
         infos = HOST_RUNNERS[base](context, arg, keys)
         wall = time.perf_counter() - t0
         per_episode = {k: np.asarray(infos[k]).sum(-1) for k in KPIS}
-        return {"per_episode": per_episode, "compile_s": 0.0, "wall_s": wall, "episodes_per_s": episodes / wall}
+        return {"per_episode": per_episode, "compile_s": 0.0, "wall_s": wall, "episodes_per_s": episodes / wall,
+                "batch": 1}  # one episode at a time on the host
     raise KeyError(f"unknown policy '{name}' (known: {', '.join(names())}, checkpoint:PATH)")

@@ -244,3 +244,28 @@ def test_concentration_floor_bounds_the_policy_and_leaves_padding_alone():
         mask = np.asarray(city.node_mask)
         np.testing.assert_allclose(conc[mask], np.asarray(raw)[mask] + floor, rtol=1e-6)
         assert (conc[mask] >= floor).all() and (conc[~mask] == 1.0).all()
+
+
+def test_an_existing_run_is_never_overwritten_silently(tmp_path, capsys):
+    run = _train(tmp_path, "run", "--max-updates", "2")
+    before = (run / "log.csv").read_text()
+    assert train.main(["--scenario", "grid2x2", "--steps", "4", "--no-progress", "--out", str(run)]) == 2
+    assert "already holds a run" in capsys.readouterr().err and (run / "log.csv").read_text() == before
+    _train(tmp_path, "run", "--overwrite")  # starts afresh
+    assert len(_log(run)) == 4
+
+
+def test_resume_names_every_differing_field(tmp_path, capsys):
+    run = _train(tmp_path, "run", "--max-updates", "2")
+    rc = train.main(["--scenario", "grid2x2", "--steps", "5", "--episodes", "8", "--batch", "2",
+                     "--updates-per-call", "2", "--seed", "5", "--solver", "highs", "--no-progress",
+                     "--out", str(run), "--resume"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "scenario.steps: 4 vs 5" in err and "env.solver.backend: 'ssp' vs 'highs'" in err
+
+
+def test_a_corrupt_checkpoint_is_named(tmp_path):
+    path = tmp_path / "bad.msgpack"
+    path.write_bytes(b"\x93\x01not a checkpoint")
+    with pytest.raises(ValueError, match="bad.msgpack: not a readable amodjax checkpoint"):
+        checkpoint.load_meta(path)

@@ -208,3 +208,19 @@ def test_default_city_calibration(city):
     equal = np.mean([_served_fraction(city, 20, True, k) for k in range(4)])
     assert 0.6 <= none <= 0.85
     assert equal > none + 0.1
+
+
+@pytest.mark.parametrize("name, option", [("grid3x3", "demand_ratio"), ("grid3x3", "json_hr"),
+                                          ("grid3x3", "json_tstep"), ("star5", "beta")])
+def test_options_without_meaning_for_a_synthetic_city_are_refused(name, option):
+    from amodjax.cities import load_scenario
+
+    with pytest.raises(ScenarioError, match=f"{option} .* has no meaning for the synthetic"):
+        load_scenario(name, **{option: 2})
+
+
+def test_zero_steps_is_refused():
+    from amodjax.cities import load_scenario
+
+    with pytest.raises(ScenarioError, match="steps"):
+        load_scenario("grid2x2", steps=0)

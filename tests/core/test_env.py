@@ -227,3 +227,11 @@ def test_padded_regions_change_nothing():
         b = jax.jit(lambda k, p=policy: rollout(env, p, k, padded))(jax.random.key(6))
         for k in ("requests", "served_demand", "revenue", "rebalancing_cost", "reward"):
             np.testing.assert_allclose(np.asarray(a[k]), np.asarray(b[k]), rtol=1e-5, err_msg=k)
+
+
+@pytest.mark.parametrize("shape", [(), (1,), (3,), (4, 1)])
+def test_an_action_of_the_wrong_shape_is_rejected_not_broadcast(shape):
+    scenario = grid_city(2, 2, steps=3)
+    obs, state = E.AMoDEnv().reset(jax.random.key(0), scenario)
+    with pytest.raises(ValueError, match=r"action must have shape \(4,\)"):
+        E.AMoDEnv().step(jax.random.key(1), state, jnp.ones(shape) / 4, scenario)
