@@ -12,7 +12,8 @@ Each seed's default checkpoint (the best validated one) and its last one are eva
 held-out demand seeds with the Dirichlet-mean action, paired with ED.  Writes
 ``experiments/results/a2c_learning.md`` (the table: means over seeds with their spread),
 ``a2c_learning.json`` and ``a2c_learning_curves.png`` (every seed's learning curve, one panel per
-run), and keeps each seed's log, validations and summary under ``experiments/results/a2c/<run>/``.
+run), and keeps each seed's log (every 10th update), validations and summary under
+``experiments/results/a2c/<run>/`` (``--report-only`` rebuilds the table and plot from them).
 """
 
 from __future__ import annotations
@@ -47,6 +48,12 @@ def read_csv(path: Path) -> dict[str, np.ndarray]:
     return {k: np.atleast_1d(rows[k]) for k in rows.dtype.names}
 
 
+def thin_log(src: Path, dst: Path, every: int = 10) -> None:
+    """Keep every ``every``-th update of a run's log.csv (the full log stays in the run directory)."""
+    lines = src.read_text().splitlines()
+    dst.write_text("\n".join([lines[0], *lines[every::every]]) + "\n")
+
+
 def smooth(y: np.ndarray, window: int) -> np.ndarray:
     window = max(1, min(window, len(y)))
     return np.convolve(y, np.ones(window) / window, mode="valid")
@@ -64,10 +71,11 @@ def main() -> None:
     p.add_argument("--data-dir", type=Path, default=ROOT.parent / "shared" / "data")
     p.add_argument("--runs", type=Path, default=ROOT / "runs" / "learning", help="where checkpoints go")
     p.add_argument("--only", nargs="*", choices=sorted(RUNS), help="run only these (default: the default list)")
+    p.add_argument("--report-only", action="store_true", help="no training: rebuild the table and plot from results")
     args = p.parse_args()
 
     for name, (options, default) in RUNS.items():
-        if (args.only and name not in args.only) or (not args.only and not default):
+        if args.report_only or (args.only and name not in args.only) or (not args.only and not default):
             continue
         out = args.runs / name
         shutil.rmtree(out, ignore_errors=True)
@@ -79,8 +87,9 @@ def main() -> None:
         shutil.rmtree(keep, ignore_errors=True)
         for seed_dir in sorted(out.glob("seed_*")):
             (keep / seed_dir.name).mkdir(parents=True)
-            for f in ("log.csv", "validation.csv", "summary.json"):
+            for f in ("validation.csv", "summary.json"):
                 shutil.copy(seed_dir / f, keep / seed_dir.name / f)
+            thin_log(seed_dir / "log.csv", keep / seed_dir.name / "log.csv")
         shutil.copy(out / "summary.json", keep / "summary.json")
 
     # the table and the curves cover every run kept so far (so --only refreshes one row)
@@ -105,7 +114,7 @@ def main() -> None:
         })
         for s in across["seeds"]:
             log = read_csv(keep / f"seed_{s}" / "log.csv")
-            window = max(1, len(log["reward"]) // 80)
+            window = max(1, len(log["reward"]) // 40)
             ax.plot(log["episodes"][window - 1:], smooth(log["reward"], window), lw=1, label=f"seed {s}")
         ax.axhline(ev[0]["ed"]["reward"]["mean"], color="k", ls="--", lw=1, label="ED (held-out)")
         ax.set_title(f"{name} ({len(across['seeds'])} seeds, {across['wall_s']:.0f} s)", fontsize=9)
