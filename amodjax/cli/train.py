@@ -222,7 +222,7 @@ def main(argv=None) -> int:
     base_meta = {"a2c": config.to_dict(), "env": env.config.to_dict(), "scenario": scenario_meta(args),
                  "num_regions": scenario.num_regions,
                  "validation": {"every": val_every, "episodes": args.val_episodes, "seed": args.val_seed}}
-    existing = [d / f for d in [out, *dirs] for f in RUN_FILES if (d / f).exists()]
+    existing = [d / f for d in dict.fromkeys([out, *dirs]) for f in RUN_FILES if (d / f).exists()]
     if args.resume and args.overwrite:
         print("error: --resume and --overwrite exclude each other", file=sys.stderr)
         return 2
