@@ -61,6 +61,8 @@ def load_scenario(
     if name in PRESETS:
         return preset(name, **knobs).load(data_dir)
     path = Path(name)
+    if path.suffix == ".json" and not path.is_file():
+        raise ScenarioError(f"{path}: file not found")
     if path.suffix == ".json" or path.exists():
         from amodjax.cities.city_json import load_city
 

@@ -224,3 +224,10 @@ def test_zero_steps_is_refused():
 
     with pytest.raises(ScenarioError, match="steps"):
         load_scenario("grid2x2", steps=0)
+
+
+def test_a_missing_scenario_file_says_so():
+    from amodjax.cities import load_scenario
+
+    with pytest.raises(ScenarioError, match="nowhere/scenario_x.json: file not found"):
+        load_scenario("nowhere/scenario_x.json")

@@ -80,16 +80,11 @@ def test_vehicles_are_conserved_under_any_action(kind):
     def policy(key, obs, state, scenario):
         return make(key, n)
 
-    def trajectory(key):
-        reset_key, steps_key = jax.random.split(key)
-        obs, state = env.reset(reset_key, CITY)
+    def record(tr):  # the state after every step
+        return tr.next_state.idle, tr.next_state.in_transit, tr.reward, tr.info["action_sanitised"]
 
-        def body(carry, k):
-            obs, state = carry
-            obs, state, reward, done, info = env.step(k, state, policy(k, obs, state, CITY), CITY)
-            return (obs, state), (state.idle, state.in_transit, reward, info["action_sanitised"])
-
-        return jax.lax.scan(body, (obs, state), jax.random.split(steps_key, CITY.steps))[1]
+    def trajectory(key):  # the shared episode loop
+        return rollout(env, policy, key, CITY, record)
 
     idle, transit, reward, sanitised = jax.jit(jax.vmap(trajectory))(jax.random.split(jax.random.key(3), 4))
     assert (np.asarray(idle) >= 0).all() and (np.asarray(transit) >= 0).all()
