@@ -38,6 +38,7 @@ from amodjax.agents import checkpoint
 from amodjax.agents.a2c import A2CConfig, grid_shape, make_train
 from amodjax.agents.networks import KINDS
 from amodjax.cli.options import add_scenario_args, env_config_from_args, scenario_from_args
+from amodjax.configs import differences
 from amodjax.core.env import AMoDEnv
 from amodjax.core.episode import ACTION_MODES, batch_rollout, episode_keys, episode_totals
 from amodjax.core.scenario import Scenario, ScenarioError
@@ -148,19 +149,6 @@ def _write_csv(path: Path, fields: list[str], rows: list[dict]) -> None:
 RUN_FILES = (checkpoint.LAST, checkpoint.BEST, "log.csv", "validation.csv", "summary.json")
 
 
-def _flatten(d: dict, prefix: str = "") -> dict:
-    out = {}
-    for k, v in d.items():
-        out.update(_flatten(v, f"{prefix}{k}.") if isinstance(v, dict) else {f"{prefix}{k}": v})
-    return out
-
-
-def config_differences(saved: dict, current: dict) -> list[str]:
-    """``field: saved vs current`` for every configuration field (flattened) that differs."""
-    a, b = _flatten(json.loads(json.dumps(saved))), _flatten(json.loads(json.dumps(current)))
-    return [f"{k}: {a.get(k)!r} vs {b.get(k)!r}" for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)]
-
-
 def _seed_slice(tree, i: int):
     return jax.tree.map(lambda x: x[i], tree)
 
@@ -250,7 +238,7 @@ def main(argv=None) -> int:
             return 2
         for s, d, meta in zip(seeds, dirs, saved, strict=True):
             keep = {k: meta.get(k) for k in (*base_meta, "seed")}
-            diff = config_differences(keep, {**base_meta, "seed": s})
+            diff = differences(keep, {**base_meta, "seed": s})
             if diff:
                 print(f"error: --resume with a different configuration than {d / checkpoint.LAST} "
                       f"(checkpoint vs now): {'; '.join(diff)}", file=sys.stderr)

@@ -35,6 +35,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
+from amodjax.configs import differences
 from amodjax.core.actions import desired_counts, is_valid_action
 from amodjax.core.demand import requests_at
 from amodjax.core.matching import match
@@ -82,15 +83,7 @@ class EnvConfig:
 
     def differences(self, other: EnvConfig) -> list[str]:
         """``field: ours vs theirs`` for each field (solver options flattened) that differs."""
-        ours, theirs = _flatten(self.to_dict()), _flatten(other.to_dict())
-        return [f"{k}: {ours[k]!r} vs {theirs[k]!r}" for k in ours if ours[k] != theirs[k]]
-
-
-def _flatten(d: dict, prefix: str = "") -> dict:
-    out = {}
-    for k, v in d.items():
-        out.update(_flatten(v, f"{prefix}{k}.") if isinstance(v, dict) else {f"{prefix}{k}": v})
-    return out
+        return differences(self.to_dict(), other.to_dict())
 
 
 @struct.dataclass
