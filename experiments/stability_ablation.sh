@@ -1,38 +1,41 @@
 #!/usr/bin/env bash
 # What makes A2C stable at 2 episodes per update (issue: A2C-GNN must learn on every seed).
-# NYC 4x4 stand-in, 16,000 episodes, seeds 1 and 2 (the ones the paper's settings collapse on),
-# trained together; one change at a time from the paper's algorithm at batch 2:
-#   paper      lr 1e-3, no concentration floor
-#   floor      lr 1e-3, concentration = softplus + 1
-#   floor+clip lr 1e-3, floor, global gradient norm clipped at 1
-#   lr         lr 5e-4, no floor
-#   default    lr 5e-4, floor (the default)
+# NYC 4x4 stand-in, 16,000 episodes, seeds 0-4 trained together; one change at a time from the
+# paper's algorithm at batch 2 (the default itself is the nyc4x4_gcn run of experiments/a2c_learning.py):
+#   paper   Adam 1e-3, no concentration floor (concentration = softplus + 1e-20)
+#   floor   Adam 1e-3, concentration = softplus + 1
+#   lr      Adam 5e-4, no floor
 # Prints, per configuration and seed, the held-out gain vs ED of the last and of the best-validated
-# checkpoint and the final validation relative to the best.   DATA=../shared/data bash experiments/stability_ablation.sh
+# checkpoint, the final validation relative to the best, and the lowest concentration the last
+# 500 updates saw (a collapsed region sits near 0).   DATA=../shared/data bash experiments/stability_ablation.sh
 set -euo pipefail
 cd "$(dirname "$0")/.."
 DATA=${DATA:-../shared/data}
 PY=${PY:-.venv/bin/python}
 OUT=${OUT:-runs/stability}
-run() {
-  local name=$1; shift
-  $PY train.py --scenario nyc4x4 --data-dir "$DATA" --seed 1 2 --episodes 16000 --no-progress --overwrite \
-      --out "$OUT/$name" "$@" > "$OUT/$name.txt"
-  for s in 1 2; do
-    $PY - "$OUT/$name/seed_$s/summary.json" "$name" "$s" <<'PY'
-import json, sys
-d = json.load(open(sys.argv[1]))
-f, v = d["final_eval"], d["validation"]
-print(f"| {sys.argv[2]} | {sys.argv[3]} | {f['last_reward_gain_vs_ed_pct']:+.2f}% | {f['reward_gain_vs_ed_pct']:+.2f}% "
-      f"| {v['last_within_pct_of_best']:+.2f}% | {d['wall_s']:.0f} |")
-PY
-  done
-}
+CONFIGS=${CONFIGS:-paper floor lr}
 mkdir -p "$OUT"
-echo "| configuration | seed | last checkpoint vs ED | best checkpoint vs ED | last validation vs best | train s (2 seeds) |"
+echo "| configuration | seed | last checkpoint vs ED | best checkpoint vs ED | last validation vs best | min concentration, last 500 updates |"
 echo "|---|---|---|---|---|---|"
-run paper --lr 1e-3 --min-concentration 0
-run floor --lr 1e-3
-run floor+clip --lr 1e-3 --max-grad-norm 1
-run lr --min-concentration 0
-run default
+for name in $CONFIGS; do
+  case $name in
+    paper) opts=(--lr 1e-3 --min-concentration 0) ;;
+    floor) opts=(--lr 1e-3) ;;
+    lr) opts=(--min-concentration 0) ;;
+    *) echo "unknown configuration $name" >&2; exit 2 ;;
+  esac
+  $PY train.py --scenario nyc4x4 --data-dir "$DATA" --seeds 5 --episodes 16000 --no-progress --overwrite \
+      --out "$OUT/$name" "${opts[@]}" > "$OUT/$name.txt"
+  $PY - "$OUT/$name" "$name" <<'PY'
+import csv, json, sys
+from pathlib import Path
+run, name = Path(sys.argv[1]), sys.argv[2]
+for d in sorted(run.glob("seed_*")):
+    s = json.loads((d / "summary.json").read_text())
+    with (d / "log.csv").open() as f:
+        low = min(float(r["conc_min"]) for r in list(csv.DictReader(f))[-500:])
+    f, v = s["final_eval"], s["validation"]
+    print(f"| {name} | {s['seed']} | {f['last_reward_gain_vs_ed_pct']:+.2f}% | {f['reward_gain_vs_ed_pct']:+.2f}% "
+          f"| {v['last_within_pct_of_best']:+.2f}% | {low:.3g} |")
+PY
+done
