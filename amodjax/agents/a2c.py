@@ -13,7 +13,7 @@ axes: ``jax.vmap(train_chunk, in_axes=(0, None, None))`` trains several seeds on
 The key of update ``u`` is ``fold_in(run_key, u)``, so a run resumed from a checkpoint
 continues exactly as the uninterrupted run would.
 
-Stability (``docs/ARCHITECTURE.md`` and ``benchmarks/RESULTS.md`` for the evidence): the paper's
+Stability (``benchmarks/RESULTS.md`` §3 has the evidence): the paper's
 algorithm at 2 episodes per update collapses on some seeds.  One region's concentration drifts
 below 1, where the Dirichlet score of that region is ~10x noisier than in the healthy regime
 (alpha ~ 100) and feeds the shared GCN weights; below ~0.03 float32 samples underflow to 0, the
