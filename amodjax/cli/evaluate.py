@@ -19,7 +19,7 @@ import sys
 import time
 from pathlib import Path
 
-from amodjax.cli.options import add_scenario_args, env_config_from_args, scenario_from_args
+from amodjax.cli.options import add_scenario_args, env_config_from_args, scenario_from_args, seed_arg
 from amodjax.core.env import AMoDEnv
 from amodjax.core.episode import ACTION_MODES
 from amodjax.core.scenario import ScenarioError
@@ -37,10 +37,10 @@ def positive_int(text: str) -> int:
 
 
 def policy_name(text: str) -> str:
-    if registry.known(text) and (not text.startswith("checkpoint") or len(text) > len("checkpoint:")):
-        return text
-    known = ", ".join(registry.names())
-    raise argparse.ArgumentTypeError(f"unknown policy {text!r} (choose {known} or checkpoint:PATH)")
+    try:
+        return registry.check_name(text)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -57,7 +57,8 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="for checkpoint policies: Dirichlet mean (default) or sampled actions (the reference)")
     p.add_argument("--episodes", type=positive_int, default=100, help="episodes (= demand seeds) per policy")
     p.add_argument("--batch", type=positive_int, default=100, help="episodes per vmapped batch")
-    p.add_argument("--seed", type=int, default=0, help="seed of the demand draws (episode i uses fold_in(seed, i))")
+    p.add_argument("--seed", type=seed_arg, default=0,
+                   help="seed of the demand draws (episode i uses fold_in(seed, i))")
     p.add_argument("--devices", type=int, default=None,
                    help="shard each batch over this many JAX devices (default: all that JAX sees)")
     p.add_argument("--out", type=Path, help="write the results as JSON here")

@@ -11,6 +11,18 @@ from amodjax.core.env import MATCHING_OBJECTIVES, EnvConfig
 from amodjax.core.scenario import Scenario
 from amodjax.solvers import RebalancingSolver
 
+
+def seed_arg(text: str) -> int:
+    """An argparse type: a seed in [0, 2**63) (what ``jax.random.key`` and NumPy both accept)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"a seed must be an integer, got {text!r}") from None
+    if not 0 <= value < 2**63:
+        raise argparse.ArgumentTypeError(f"a seed must be in [0, 2**63), got {value}")
+    return value
+
+
 SCENARIO_KNOBS = ("data_dir", "demand_ratio", "json_hr", "json_tstep", "beta", "steps", "city_seed")
 
 
@@ -28,7 +40,7 @@ def add_scenario_args(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--json-tstep", type=int, help="minutes per step (JSON cities)")
     g.add_argument("--beta", type=float, help="operating cost per vehicle-minute ($)")
     g.add_argument("--steps", type=int, help="episode length T in steps")
-    g.add_argument("--city-seed", type=int, default=0, help="seed of the synthetic city's prices/demand jitter")
+    g.add_argument("--city-seed", type=seed_arg, default=0, help="seed of the synthetic city's prices/demand jitter")
     e = parser.add_argument_group("environment")
     e.add_argument("--solver", choices=solvers.available(), default=RebalancingSolver().backend,
                    help="rebalancing solver backend")

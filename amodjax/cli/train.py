@@ -37,7 +37,7 @@ from tqdm import tqdm
 from amodjax.agents import checkpoint
 from amodjax.agents.a2c import A2CConfig, grid_shape, make_train
 from amodjax.agents.networks import KINDS
-from amodjax.cli.options import add_scenario_args, env_config_from_args, scenario_from_args
+from amodjax.cli.options import add_scenario_args, env_config_from_args, scenario_from_args, seed_arg
 from amodjax.configs import differences
 from amodjax.core.env import AMoDEnv
 from amodjax.core.episode import ACTION_MODES, batch_rollout, episode_keys, episode_totals
@@ -73,7 +73,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     t.add_argument("--faithful", action="store_true",
                    help="the paper's algorithm: batch 1, lr 1e-3, 16000 episodes, none of the default's "
                         "stabilisers (explicit options win)")
-    t.add_argument("--seed", type=int, nargs="+", default=[0],
+    t.add_argument("--seed", type=seed_arg, nargs="+", default=[0],
                    help="training seed(s); several seeds train together in one compiled, vmapped run")
     t.add_argument("--seeds", type=int, help="train seeds 0 .. K-1 together (instead of --seed)")
     t.add_argument("--out", type=Path, default=Path("runs/a2c"), help="output directory")
@@ -87,10 +87,10 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help=f"updates between validations, a multiple of --updates-per-call (default: about "
                         f"{VALIDATIONS_PER_RUN} per run)")
     v.add_argument("--val-episodes", type=int, default=16, help="validation episodes (fixed demand seeds)")
-    v.add_argument("--val-seed", type=int, default=2_000_000, help="validation demand seeds (not trained on)")
+    v.add_argument("--val-seed", type=seed_arg, default=2_000_000, help="validation demand seeds (not trained on)")
     e = p.add_argument_group("final evaluation")
     e.add_argument("--eval-episodes", type=int, default=50)
-    e.add_argument("--eval-seed", type=int, default=1_000_000, help="demand seeds not used in training")
+    e.add_argument("--eval-seed", type=seed_arg, default=1_000_000, help="demand seeds not used in training")
     e.add_argument("--action", choices=ACTION_MODES, default="mean",
                    help="evaluate the Dirichlet mean (default) or sampled actions (the reference)")
     return p.parse_args(argv)

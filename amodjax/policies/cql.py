@@ -322,7 +322,7 @@ def train_cql(env: AMoDEnv, scenario: Scenario, key: jax.Array, config: CQLConfi
 _TRAINED: dict[tuple, tuple[Scenario, CQLTable]] = {}
 
 
-@policy("cql")
+@policy("cql", argument="EPISODES")
 def _cql(context: PolicyContext, arg: str | None) -> Policy:
     """Cascaded tabular Q-learning, trained on the fly (fixed seed); ``cql:EPISODES`` sets the budget."""
     config = CQLConfig() if arg is None else CQLConfig(episodes=int(arg))

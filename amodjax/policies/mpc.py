@@ -298,7 +298,7 @@ def mpc_episodes(
     return {name: np.stack([e[name] for e in episodes]) for name in episodes[0]}
 
 
-@host_runner("mpc")
+@host_runner("mpc", argument="H")
 def _mpc(context: PolicyContext, arg: str | None, keys: jax.Array) -> dict[str, np.ndarray]:
     """MPC-standard oracle (perfect foresight, HiGHS); ``mpc:H`` sets the horizon."""
     config = MPCConfig() if arg is None else MPCConfig(horizon=int(arg))

@@ -40,19 +40,25 @@ PolicyFactory = Callable[[PolicyContext, str | None], Policy]
 HostRunner = Callable[[PolicyContext, str | None, jax.Array], dict[str, np.ndarray]]
 POLICIES: dict[str, PolicyFactory] = {}
 HOST_RUNNERS: dict[str, HostRunner] = {}
+ARGUMENTS: dict[str, str | None] = {}  # name -> what its ":ARG" is ("PATH", "H", ...), None = takes none
+INTEGER_ARGUMENTS = ("H", "EPISODES")  # argument names that must be positive integers
 
 
-def policy(name: str):
+def policy(name: str, argument: str | None = None):
+    """Register a factory as policy ``name``; ``argument`` names what ``name:ARG`` takes (None: nothing)."""
+
     def register(factory: PolicyFactory) -> PolicyFactory:
-        POLICIES[name] = factory
+        POLICIES[name], ARGUMENTS[name] = factory, argument
         return factory
 
     return register
 
 
-def host_runner(name: str):
+def host_runner(name: str, argument: str | None = None):
+    """Register a host-side planner as policy ``name`` (``argument`` as for :func:`policy`)."""
+
     def register(runner: HostRunner) -> HostRunner:
-        HOST_RUNNERS[name] = runner
+        HOST_RUNNERS[name], ARGUMENTS[name] = runner, argument
         return runner
 
     return register
@@ -68,6 +74,21 @@ def known(name: str) -> bool:
     return base in POLICIES or base in HOST_RUNNERS
 
 
+def check_name(name: str) -> str:
+    """``name`` if it is a registered policy with a valid argument, else ``ValueError`` saying what is wrong."""
+    base, arg = split_name(name)
+    if not known(base):
+        raise ValueError(f"unknown policy {base!r} (known: {', '.join(names())})")
+    expected = ARGUMENTS.get(base)
+    if expected is None and (arg is not None or name.endswith(":")):
+        raise ValueError(f"policy {base!r} takes no argument, got {name!r}")
+    if expected == "PATH" and arg is None:
+        raise ValueError(f"policy {base!r} needs a path: {base}:PATH")
+    if expected in INTEGER_ARGUMENTS and arg is not None and not (arg.isdigit() and int(arg) > 0):
+        raise ValueError(f"{base}:{expected} needs a positive integer {expected}, got {arg!r}")
+    return name
+
+
 def names() -> list[str]:
     return sorted(POLICIES) + sorted(HOST_RUNNERS)
 
@@ -75,7 +96,7 @@ def names() -> list[str]:
 def evaluate(name: str, context: PolicyContext, episodes: int, batch: int, seed: int,
              devices: int | None = 1) -> dict:
     """Per-episode totals and timing of policy ``name`` on ``episodes`` episodes (paired keys)."""
-    base, arg = split_name(name)
+    base, arg = split_name(check_name(name))
     if base in POLICIES:
         fn = POLICIES[base](context, arg)
         return evaluate_policy(context.env, fn, context.scenario, episodes, batch, seed, devices)

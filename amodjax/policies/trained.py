@@ -6,7 +6,7 @@ from amodjax.core.episode import Policy
 from amodjax.policies.registry import PolicyContext, policy
 
 
-@policy("checkpoint")
+@policy("checkpoint", argument="PATH")
 def _checkpoint(context: PolicyContext, arg: str | None) -> Policy:
     """A policy trained by train.py: ``checkpoint:RUN_DIR`` or ``checkpoint:FILE``."""
     from amodjax.agents.a2c import policy_from_checkpoint  # the agents need flax: import on use

@@ -55,6 +55,13 @@ def test_json_scenario_with_reference_knobs(tmp_path, data_dir):
     (["--scenario", "atlantis"], "unknown scenario 'atlantis'"),
     (["--scenario", "nyc_brooklyn", "--data-dir", "/nonexistent"], "none of ['scenario_nyc_brooklyn.json'] found"),
     (["--scenario", "grid2x2", "--episodes", "0"], "must be >= 1"),
+    (["--policy", "ed:xyz"], "policy 'ed' takes no argument, got 'ed:xyz'"),
+    (["--policy", "mpc:abc"], "mpc:H needs a positive integer H, got 'abc'"),
+    (["--policy", "checkpoint"], "policy 'checkpoint' needs a path: checkpoint:PATH"),
+    (["--policy", "greedy"], "unknown policy 'greedy'"),
+    (["--seed", str(2**64)], "a seed must be in [0, 2**63)"),
+    (["--city-seed", "-1"], "a seed must be in [0, 2**63)"),
+    (["--out", "/"], "--out / is a directory, not a file"),
 ])
 def test_bad_options_give_clear_errors(args, message):
     proc = subprocess.run([sys.executable, str(ROOT / "evaluate.py"), *args], capture_output=True, text=True,
