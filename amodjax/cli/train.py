@@ -316,8 +316,10 @@ def main(argv=None) -> int:
 
     best_states = _stack([checkpoint.load(d / checkpoint.BEST, _seed_slice(state, i))[0]
                           for i, d in enumerate(dirs)])
-    evals = {name: evaluate_seeds(agent, env, scenario, st.params["actor"], args.eval_episodes, args.eval_seed,
-                                  args.action) for name, st in (("best", best_states), ("last", state))}
+    # best and last of every seed in one compiled call: (2S, ...) parameters
+    both = jax.tree.map(lambda b, la: jnp.concatenate([b, la]), best_states.params["actor"], state.params["actor"])
+    per_policy = evaluate_seeds(agent, env, scenario, both, args.eval_episodes, args.eval_seed, args.action)
+    evals = {"best": per_policy[:len(seeds)], "last": per_policy[len(seeds):]}
     ed = evaluate_policy(env, equal_distribution, scenario, args.eval_episodes, min(args.eval_episodes, 50),
                          args.eval_seed)
     s_ed = summarize(ed["per_episode"])
