@@ -47,7 +47,7 @@ def main() -> None:
     t0 = time.perf_counter()
     ref_rewards = []
     for i in range(ref_episodes):
-        demand = np.asarray(episode_requests(jax.random.key(i), scenario.demand_rate, scenario.poisson_terms))
+        demand = np.asarray(episode_requests(jax.random.key(i), scenario.demand_rate, scenario.poisson))
         ref_rewards.append(run_episode(host, demand, ref_ed)["reward"].sum())
     ref_rate = ref_episodes / (time.perf_counter() - t0)
     rows.append(["NumPy + HiGHS reference (sequential)", 1, ref_episodes, "-", f"{ref_rate:.2f}", "1x",

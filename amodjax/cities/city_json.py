@@ -28,6 +28,7 @@ import numpy as np
 from amodjax.core.scenario import (
     Scenario,
     ScenarioError,
+    check_fits_in_memory,
     edges_adjacency,
     grid_adjacency,
     grid_coords,
@@ -89,6 +90,7 @@ def city_arrays(
         raise ScenarioError(f"{source}: nlat and nlon must be positive integers, got {nlat!r}, {nlon!r}")
     n = nlat * nlon
     horizon = 2 * steps
+    check_fits_in_memory(n, horizon, source)
     start = json_hr * 60
 
     rate = np.zeros((horizon, n, n))
@@ -157,6 +159,9 @@ def city_arrays(
         raise ScenarioError(f"{source}: fleet of {acc} vehicles gives 0 per region for {n} regions")
 
     if "topology_graph" in data:
+        if not isinstance(data["topology_graph"], list):
+            raise ScenarioError(f"{source}: 'topology_graph' must be a list of {{\"i\": .., \"j\": ..}} edge records, "
+                                f"got {json.dumps(data['topology_graph'])} (leave the key out for the grid graph)")
         edges = []
         for k, rec in enumerate(data["topology_graph"]):
             where = f"{source}: topology_graph[{k}]"

@@ -17,7 +17,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from amodjax.core.scenario import Scenario, ScenarioError, grid_adjacency, grid_coords, make_scenario
+from amodjax.core.scenario import (
+    Scenario, ScenarioError, check_fits_in_memory, grid_adjacency, grid_coords, make_scenario,
+)
 
 # ---------------------------------------------------------------------------- validation
 
@@ -186,6 +188,7 @@ def grid_city(
     nlat = _require_int("nlat", nlat, 1)
     nlon = _require_int("nlon", nlon, 1)
     steps = _require_int("steps", steps, 1)
+    check_fits_in_memory(nlat * nlon, 2 * steps, f"grid_city({nlat}x{nlon}, T={steps})")
     minutes_per_step = _require_float("minutes_per_step", minutes_per_step)
     if minutes_per_step <= 0:
         raise ScenarioError(f"minutes_per_step must be > 0, got {minutes_per_step!r}")
@@ -276,6 +279,7 @@ def star_to_complete(
     """
     n = _require_int("n", n, 2)
     steps = _require_int("steps", steps, 1)
+    check_fits_in_memory(n, 2 * steps, f"star_to_complete(n={n}, T={steps})")
     hub = _require_int("hub", hub, 0)
     if hub >= n:
         raise ScenarioError(f"hub must be a region in 0..{n - 1}, got {hub}")

@@ -19,7 +19,11 @@ import sys
 import time
 from pathlib import Path
 
-from amodjax.cli.options import add_scenario_args, env_config_from_args, scenario_from_args, seed_arg
+from amodjax.cli.options import (
+    add_scenario_args, env_config_from_args, explicit_env_options, scenario_from_args, seed_arg,
+)
+from amodjax.configs import differences
+from amodjax.core.env import EnvConfig
 from amodjax.core.env import AMoDEnv
 from amodjax.core.episode import ACTION_MODES
 from amodjax.core.scenario import ScenarioError
@@ -27,6 +31,7 @@ from amodjax.eval.evaluation import summarize
 from amodjax.eval.tables import csv_text, format_run, format_table
 from amodjax.io import atomic_write_text, check_writable
 from amodjax.policies import registry
+from amodjax.policies.trained import trained_env_config
 
 
 def positive_int(text: str) -> int:
@@ -67,17 +72,44 @@ def parse_args(argv=None) -> argparse.Namespace:
     return p.parse_args(argv)
 
 
+def sweep_env_config(args: argparse.Namespace) -> EnvConfig:
+    """The environment every policy of the sweep runs in (so that their rows are paired).
+
+    With checkpoints in the sweep it is theirs (they must agree): a policy is evaluated in the
+    environment it was trained in, and an option given on the command line that contradicts
+    it is an error naming the field.  Without, it is the defaults plus the options given.
+    """
+    trained = {p: c for p in args.policy if (c := trained_env_config(p)) is not None}
+    if not trained:
+        return env_config_from_args(args)
+    (first, base), *others = trained.items()
+    for name, config in others:
+        if diff := base.differences(config):
+            raise ValueError(f"{first} and {name} were trained in different environments ({'; '.join(diff)}): "
+                             "evaluate them in separate runs")
+    explicit = explicit_env_options(args)
+    asked = env_config_from_args(args, base).to_dict()
+    conflicts = differences({k: base.to_dict()[k] for k in explicit}, {k: asked[k] for k in explicit})
+    if conflicts:
+        raise ValueError(f"{first} was trained in another environment than the options ask for (trained vs asked): "
+                         f"{'; '.join(conflicts)}; leave the option out to evaluate in the checkpoint's environment")
+    return base
+
+
 def main(argv=None) -> int:
     args = parse_args(argv)
-    env = AMoDEnv(env_config_from_args(args))
-    try:  # every scenario and output path is checked before the first episode
+    try:  # the environment, every scenario and output path are checked before the first episode
+        env = AMoDEnv(sweep_env_config(args))
         scenarios = {name: scenario_from_args(args, name) for name in args.scenario}
         for path, what in ((args.out, "--out"), (args.table, "--table"), (args.csv, "--csv")):
             if path is not None:
                 check_writable(path, what)
-    except (ScenarioError, ValueError) as e:
+    except (ScenarioError, ValueError, FileNotFoundError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    if env.config != env_config_from_args(args):
+        print(f"environment of the checkpoint(s): {'; '.join(EnvConfig().differences(env.config))} "
+              "(default vs used)", flush=True)
     results, t0 = [], time.perf_counter()
     for name, scenario in scenarios.items():
         context = registry.PolicyContext(env, scenario, args.action)
@@ -89,7 +121,8 @@ def main(argv=None) -> int:
                 return 2
             result = {
                 "scenario": name, "policy": policy, "episodes": args.episodes, "seed": args.seed,
-                "batch": run["batch"], "solver": args.solver, "steps": scenario.steps, "action": args.action,
+                "batch": run["batch"], "solver": env.config.solver.backend, "steps": scenario.steps,
+                "action": args.action, "env": env.config.to_dict(),
                 **summarize(run["per_episode"]),
                 "wall_s": run["wall_s"], "compile_s": run["compile_s"], "episodes_per_s": run["episodes_per_s"],
                 "per_episode": {k: v.tolist() for k, v in run["per_episode"].items()},

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 from pathlib import Path
 
 from amodjax import solvers
@@ -41,13 +42,16 @@ def add_scenario_args(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--beta", type=float, help="operating cost per vehicle-minute ($)")
     g.add_argument("--steps", type=int, help="episode length T in steps")
     g.add_argument("--city-seed", type=seed_arg, default=0, help="seed of the synthetic city's prices/demand jitter")
-    e = parser.add_argument_group("environment")
-    e.add_argument("--solver", choices=solvers.available(), default=RebalancingSolver().backend,
-                   help="rebalancing solver backend")
-    e.add_argument("--matching-objective", choices=MATCHING_OBJECTIVES, default="price",
-                   help="matching LP objective: price (reference code) or profit (paper)")
-    e.add_argument("--no-clip", dest="clip", action="store_false",
-                   help="do not clip the per-step matching reward at 0 (the reference clips)")
+    e = parser.add_argument_group("environment (evaluating a checkpoint, options left out are the checkpoint's)")
+    e.add_argument("--solver", choices=solvers.available(), default=None,
+                   help=f"rebalancing solver backend (default {EnvConfig().solver.backend})")
+    e.add_argument("--matching-objective", choices=MATCHING_OBJECTIVES, default=None,
+                   help="matching LP objective: price (reference code, the default) or profit (paper)")
+    clip = e.add_mutually_exclusive_group()
+    clip.add_argument("--no-clip", dest="clip", action="store_const", const=False, default=None,
+                      help="do not clip the per-step matching reward at 0 (the reference clips)")
+    clip.add_argument("--clip", dest="clip", action="store_const", const=True,
+                      help="clip the per-step matching reward at 0 (the default)")
 
 
 def scenario_from_args(args: argparse.Namespace, name: str | None = None) -> Scenario:
@@ -58,6 +62,13 @@ def scenario_from_args(args: argparse.Namespace, name: str | None = None) -> Sce
     return load_scenario(args.scenario if name is None else name, **{k: getattr(args, k) for k in SCENARIO_KNOBS})
 
 
-def env_config_from_args(args: argparse.Namespace) -> EnvConfig:
-    return EnvConfig(matching_objective=args.matching_objective, clip_matching_reward=args.clip,
-                     solver=RebalancingSolver(backend=args.solver))
+def explicit_env_options(args: argparse.Namespace) -> dict:
+    """The environment fields the command line sets, as ``EnvConfig`` keyword arguments."""
+    given = {"matching_objective": args.matching_objective, "clip_matching_reward": args.clip,
+             "solver": None if args.solver is None else RebalancingSolver(backend=args.solver)}
+    return {k: v for k, v in given.items() if v is not None}
+
+
+def env_config_from_args(args: argparse.Namespace, base: EnvConfig | None = None) -> EnvConfig:
+    """``base`` (default: the defaults) with the options the command line sets."""
+    return dataclasses.replace(EnvConfig() if base is None else base, **explicit_env_options(args))

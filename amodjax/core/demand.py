@@ -1,16 +1,29 @@
 """Poisson travel demand, drawn step by step inside the jitted environment.
 
-``jax.random.poisson`` runs data-dependent while-loops that are slow under ``vmap`` on XLA's
-CPU backend (about 0.4 us per draw here).  Rates are bounded and known when the scenario is
-built, so we draw by inverse-CDF search with a fixed number of terms instead: one uniform per
-cell and ``terms`` fused multiply-adds, exact up to a tail mass below ``TAIL`` (1e-12).
+Two exact samplers, chosen per cell by its rate, so a draw never depends on the other cells:
 
-The uniform of cell (i, j) is a counter-based hash of (key, i, j) (threefry), so a draw does
-not depend on the array's size: padding a city with masked regions leaves its requests
-unchanged (and it is faster than ``jax.random.uniform`` here).
+* rates up to ``SERIES_MAX_RATE`` (every built-in city at its calibrated demand): inverse-CDF
+  search with a fixed number of terms, one uniform per cell and ``terms`` fused
+  multiply-adds, exact up to a tail mass below ``TAIL`` (1e-12). ``jax.random.poisson``'s
+  data-dependent loops are slow under ``vmap`` on XLA's CPU backend (~0.4 us per draw), this
+  is not.  Above ``SERIES_MAX_RATE`` the series would need ever more terms (and ``exp(-rate)``
+  underflows in float32 past ~87), so
+* larger rates, up to ``MAX_RATE``, use ``jax.random.poisson`` (transformed rejection, PTRS:
+  a constant expected number of rounds at any rate) with a key of the cell's own.  Above
+  ``MAX_RATE`` float32 PTRS loses accuracy (its variance is off by 0.7% at 3e5), so
+  scenarios are refused there (``amodjax.core.scenario.make_scenario``).
+
+Which sampler a scenario needs is static (:class:`PoissonPlan`), so a city whose rates are
+all small pays nothing for the large-rate path.
+
+The uniform and the key of cell (i, j) are counter-based hashes of (key, i, j) (threefry), so
+a draw does not depend on the array's size: padding a city with masked regions leaves its
+requests unchanged (and it is faster than ``jax.random.uniform`` here).
 """
 
 from __future__ import annotations
+
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -18,11 +31,41 @@ from jax.extend.random import threefry_2x32
 from scipy.stats import poisson
 
 TAIL = 1e-12
+SERIES_MAX_RATE = 60.0  # above every built-in city's rates; exp(-60) is still a normal float32
+MAX_RATE = 1e5  # requests per step and OD pair; float32 PTRS is exact in mean and variance up to here
+
+
+class PoissonPlan(NamedTuple):
+    """Static shape of the sampler for a scenario (hashable: a jit-static field).
+
+    terms: terms of the inverse-CDF series (enough for rates up to ``min(max_rate, SERIES_MAX_RATE)``).
+    large: some rate exceeds ``SERIES_MAX_RATE``, so the rejection sampler is compiled in.
+    """
+
+    terms: int
+    large: bool
+
+    def merge(self, other: PoissonPlan) -> PoissonPlan:
+        """A plan that is exact for both scenarios' rates (for stacking cities)."""
+        return PoissonPlan(max(self.terms, other.terms), self.large or other.large)
 
 
 def poisson_terms(max_rate: float) -> int:
     """Number of terms so that ``P(X >= terms) < TAIL`` for every rate up to ``max_rate``."""
     return int(poisson.isf(TAIL, max(max_rate, 1e-6))) + 2
+
+
+def poisson_plan(max_rate: float) -> PoissonPlan:
+    """The sampler that is exact for rates in ``[0, max_rate]``."""
+    return PoissonPlan(poisson_terms(min(max_rate, SERIES_MAX_RATE)), bool(max_rate > SERIES_MAX_RATE))
+
+
+def _cell_counters(shape: tuple[int, int]) -> jax.Array:
+    """(n0 * n1,) uint32 counter ``i << 16 | j`` of each cell, row-major."""
+    n0, n1 = shape
+    i = jnp.arange(n0, dtype=jnp.uint32)[:, None]
+    j = jnp.arange(n1, dtype=jnp.uint32)[None, :]
+    return ((i << 16) | j).reshape(-1)
 
 
 def cell_uniform(key: jax.Array, shape: tuple[int, int], dtype=jnp.float32) -> jax.Array:
@@ -32,18 +75,14 @@ def cell_uniform(key: jax.Array, shape: tuple[int, int], dtype=jnp.float32) -> j
     threefry hashes counters two by two), so any prefix block is the same at any size
     (``n0 < 2**15``, ``n1 < 2**16``).
     """
-    n0, n1 = shape
-    i = jnp.arange(n0, dtype=jnp.uint32)[:, None]
-    j = jnp.arange(n1, dtype=jnp.uint32)[None, :]
-    counter = ((i << 16) | j).reshape(-1)
+    counter = _cell_counters(shape)
     bits = threefry_2x32(jax.random.key_data(key), jnp.concatenate([counter, counter ^ jnp.uint32(1 << 31)]))
     mantissa = (bits[: counter.size] >> 9) | jnp.uint32(0x3F800000)  # a float in [1, 2)
-    return (jax.lax.bitcast_convert_type(mantissa, jnp.float32) - 1.0).reshape(n0, n1).astype(dtype)
+    return (jax.lax.bitcast_convert_type(mantissa, jnp.float32) - 1.0).reshape(shape).astype(dtype)
 
 
-def sample_poisson(key: jax.Array, rate: jax.Array, terms: int) -> jax.Array:
-    """Poisson draws with rates ``rate`` (N, N), int32; ``terms`` is static."""
-    u = cell_uniform(key, rate.shape, rate.dtype)
+def _series_poisson(u: jax.Array, rate: jax.Array, terms: int) -> jax.Array:
+    """Inverse CDF: the least ``k < terms`` with ``u <= P(X <= k)`` (else ``terms``)."""
     p = jnp.exp(-rate)
     cdf = p
     count = (u > cdf).astype(jnp.int32)
@@ -54,7 +93,31 @@ def sample_poisson(key: jax.Array, rate: jax.Array, terms: int) -> jax.Array:
     return count
 
 
-def requests_at(demand_key: jax.Array, rate: jax.Array, t: jax.Array, terms: int) -> jax.Array:
+def _rejection_poisson(key: jax.Array, rate: jax.Array) -> jax.Array:
+    """``jax.random.poisson`` per cell with the key ``fold_in(key, counter)`` (padding-stable)."""
+    keys = jax.vmap(jax.random.fold_in, (None, 0))(key, _cell_counters(rate.shape))
+    draws = jax.vmap(jax.random.poisson)(keys, rate.reshape(-1))
+    return draws.reshape(rate.shape).astype(jnp.int32)
+
+
+def sample_poisson(key: jax.Array, rate: jax.Array, plan: PoissonPlan | int) -> jax.Array:
+    """Poisson draws (N, N) int32 with rates ``rate`` (N, N); ``plan`` is static.
+
+    An int ``plan`` is the number of series terms with no large rates (rates must then be at
+    most ``SERIES_MAX_RATE``).
+    """
+    plan = plan if isinstance(plan, PoissonPlan) else PoissonPlan(int(plan), False)
+    u = cell_uniform(key, rate.shape, rate.dtype)
+    if not plan.large:
+        return _series_poisson(u, rate, plan.terms)
+    large = rate > SERIES_MAX_RATE
+    small = _series_poisson(u, jnp.where(large, 0.0, rate), plan.terms)
+    # The rejection sampler's own key, so its uniforms are independent of the series' ``u``.
+    big = _rejection_poisson(jax.random.fold_in(key, 1 << 30), jnp.where(large, rate, SERIES_MAX_RATE + 1.0))
+    return jnp.where(large, big, small)
+
+
+def requests_at(demand_key: jax.Array, rate: jax.Array, t: jax.Array, plan: PoissonPlan | int) -> jax.Array:
     """Requests (N, N) issued at step ``t`` for rates ``rate`` (H, N, N); none past ``H``.
 
     Each step draws from ``fold_in(demand_key, t)``, so an episode's demand depends on its
@@ -63,9 +126,9 @@ def requests_at(demand_key: jax.Array, rate: jax.Array, t: jax.Array, terms: int
     h = rate.shape[0]
     lam = jax.lax.dynamic_index_in_dim(rate, jnp.minimum(t, h - 1), keepdims=False)
     lam = jnp.where(t < h, lam, 0.0)
-    return sample_poisson(jax.random.fold_in(demand_key, t), lam, terms)
+    return sample_poisson(jax.random.fold_in(demand_key, t), lam, plan)
 
 
-def episode_requests(demand_key: jax.Array, rate: jax.Array, terms: int) -> jax.Array:
+def episode_requests(demand_key: jax.Array, rate: jax.Array, plan: PoissonPlan | int) -> jax.Array:
     """All requests (H, N, N) that an episode with this demand key would see (for oracles)."""
-    return jax.vmap(lambda t: requests_at(demand_key, rate, t, terms))(jnp.arange(rate.shape[0]))
+    return jax.vmap(lambda t: requests_at(demand_key, rate, t, plan))(jnp.arange(rate.shape[0]))

@@ -40,6 +40,7 @@ from amodjax.core.actions import desired_counts, is_valid_action
 from amodjax.core.demand import requests_at
 from amodjax.core.matching import match
 from amodjax.core.scenario import Scenario
+from amodjax.core.sums import ordered_sum
 from amodjax.solvers import RebalancingSolver, rebalance
 
 MatchingObjective = Literal["price", "profit"]  # reference CPLEX model (price) / paper (price - cost)
@@ -158,7 +159,8 @@ def apply_matching(state: EnvState, served: jax.Array, requests: jax.Array, scen
         in_transit=dispatch(state.in_transit, served, trip_time, config.arrival_delay),
         requests=requests.sum(dtype=jnp.int32), served=per_origin,
         served_demand=per_origin.sum(dtype=jnp.int32),
-        revenue=(served * price).sum(), trip_cost=(served * trip_cost).sum(),
+        # Ordered float sums: an episode's KPIs are bitwise the same at any batch size.
+        revenue=ordered_sum(served * price), trip_cost=ordered_sum(served * trip_cost),
     )
 
 
@@ -224,7 +226,7 @@ class AMoDEnv:
     def reset(self, key: jax.Array, scenario: Scenario) -> tuple[jax.Array, EnvState]:
         """Start an episode whose demand is drawn from ``key``; returns (obs (N, F), state)."""
         state = initial_state(key, scenario)
-        requests = requests_at(key, scenario.demand_rate, state.t, scenario.poisson_terms)
+        requests = requests_at(key, scenario.demand_rate, state.t, scenario.poisson)
         state = matching_step(state, requests, scenario, self.config)
         return observe(state, scenario, self.config), state
 
@@ -249,7 +251,7 @@ class AMoDEnv:
         info["action_sanitised"] = ~is_valid_action(action, scenario.node_mask)
         state = arrival_step(state)
         done = state.t >= scenario.steps
-        requests = requests_at(state.demand_key, scenario.demand_rate, state.t, scenario.poisson_terms)
+        requests = requests_at(state.demand_key, scenario.demand_rate, state.t, scenario.poisson)
         state = matching_step(state, requests, scenario, config)
         return observe(state, scenario, config), state, info["reward"], done, info, flow
 

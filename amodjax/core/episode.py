@@ -22,6 +22,7 @@ from flax import struct
 
 from amodjax.core.env import AMoDEnv, EnvState
 from amodjax.core.scenario import Scenario
+from amodjax.core.sums import ordered_sum
 
 Policy = Callable[[jax.Array, jax.Array, EnvState, Scenario], jax.Array]
 """``(key, obs (N, F), state, scenario) -> action (N,)``: desired shares of the idle vehicles."""
@@ -110,5 +111,5 @@ def batch_rollout(env: AMoDEnv, policy: Policy, keys: jax.Array, scenario: Scena
 
 
 def episode_totals(infos: dict[str, jax.Array]) -> dict[str, jax.Array]:
-    """Sum the per-step KPIs over the (last) step axis."""
-    return {k: jnp.sum(v, axis=-1) for k, v in infos.items() if k not in ("fleet", "action_sanitised")}
+    """Sum the per-step KPIs over the (last) step axis (float sums in a batch-independent order)."""
+    return {k: ordered_sum(v, -1) for k, v in infos.items() if k not in ("fleet", "action_sanitised")}

@@ -10,6 +10,8 @@ Scenarios of different cities become vmappable together with :func:`pad` and :fu
 
 from __future__ import annotations
 
+import functools
+import os
 from collections.abc import Sequence
 
 import jax
@@ -17,11 +19,43 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from amodjax.core.demand import poisson_terms
+from amodjax.core.demand import MAX_RATE, PoissonPlan, poisson_plan
 
 
 class ScenarioError(ValueError):
     """A scenario (file, preset or arrays) is malformed or inconsistent."""
+
+
+# Vehicle counts are exact integers in float32 (observations, relaxed solvers) up to 2**24.
+MAX_FLEET = 2**24
+# Host bytes per (t, i, j) cell while a scenario is built: the float64 inputs, the rankings
+# (int64 during the sort): 58 bytes at peak (tracemalloc, grid 12x12 and 20x20), plus 20
+# for the five float32/int32 device copies.
+BYTES_PER_CELL = 80
+
+
+def available_memory() -> int:
+    """Bytes of memory available to a new allocation (Linux ``MemAvailable``; else total RAM)."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+
+
+def check_fits_in_memory(num_regions: int, horizon: int, source: str) -> None:
+    """Refuse, before allocating, a city whose (H, N, N) arrays cannot fit in this machine's memory."""
+    need = BYTES_PER_CELL * horizon * num_regions**2
+    have = available_memory()
+    if need > have:
+        raise ScenarioError(
+            f"{source}: {num_regions} regions x {horizon} demand steps need about {need / 2**30:,.1f} GiB for the "
+            f"scenario's (H, N, N) arrays, more than the {have / 2**30:,.1f} GiB available here "
+            "(use fewer regions or a shorter episode)"
+        )
 
 
 @struct.dataclass
@@ -43,7 +77,7 @@ class Scenario:
       expected_revenue: (H, N) float     ``sum_j demand_rate * price`` per origin (observations).
       steps:            static int       episode length T.
       queue_length:     static int       1 + the longest trip or rebalancing time (in-transit queue).
-      poisson_terms:    static int       terms of the inverse-CDF Poisson sampler (see demand.py).
+      poisson:          static PoissonPlan  which Poisson samplers the rates need (see demand.py).
     """
 
     demand_rate: jax.Array
@@ -60,7 +94,7 @@ class Scenario:
     expected_revenue: jax.Array
     steps: int = struct.field(pytree_node=False)
     queue_length: int = struct.field(pytree_node=False)
-    poisson_terms: int = struct.field(pytree_node=False)
+    poisson: PoissonPlan = struct.field(pytree_node=False)
 
     @property
     def num_regions(self) -> int:
@@ -142,6 +176,16 @@ def make_scenario(
     if rate.ndim != 3 or rate.shape[1] != rate.shape[2]:
         raise ScenarioError(f"{source}: demand_rate must have shape (H, N, N), got {rate.shape}")
     h, n, _ = rate.shape
+    check_fits_in_memory(n, h, source)
+    if not np.all(np.isfinite(rate)):
+        raise ScenarioError(f"{source}: demand_rate has non-finite values")
+    if (rate < 0).any():
+        raise ScenarioError(f"{source}: negative demand rate at (t, i, j) = {tuple(np.argwhere(rate < 0)[0])}")
+    if (rate > MAX_RATE).any():
+        where = tuple(int(x) for x in np.argwhere(rate > MAX_RATE)[0])
+        raise ScenarioError(f"{source}: demand rate {rate[where]:.4g} at (t, i, j) = {where} is above {MAX_RATE:.0e} "
+                            "requests per step between one pair of regions, where the Poisson sampler is exact "
+                            "(lower the demand ratio or use shorter steps)")
     for name, arr, shape in [
         ("price", price, (h, n, n)),
         ("trip_time", trip_time, (h, n, n)),
@@ -152,14 +196,10 @@ def make_scenario(
             raise ScenarioError(f"{source}: {name} must have shape {shape}, got {arr.shape}")
         if not np.all(np.isfinite(arr)):
             raise ScenarioError(f"{source}: {name} has non-finite values")
-    if not np.all(np.isfinite(rate)):
-        raise ScenarioError(f"{source}: demand_rate has non-finite values")
     if not np.isfinite(cost_per_step) or cost_per_step < 0:
         raise ScenarioError(f"{source}: cost per vehicle-step must be finite and >= 0, got {cost_per_step}")
     if steps < 1 or steps > h:
         raise ScenarioError(f"{source}: episode length T={steps} must be in [1, {h}] (demand steps)")
-    if (rate < 0).any():
-        raise ScenarioError(f"{source}: negative demand rate at (t, i, j) = {tuple(np.argwhere(rate < 0)[0])}")
     if (price < 0).any():
         raise ScenarioError(f"{source}: negative price at (t, i, j) = {tuple(np.argwhere(price < 0)[0])}")
     short = (rate > 0) & (trip_time < 1)
@@ -173,6 +213,9 @@ def make_scenario(
         raise ScenarioError(f"{source}: negative initial fleet in region {int(np.argmax(idle < 0))}")
     if idle.sum() <= 0:
         raise ScenarioError(f"{source}: the fleet is empty (initial idle vehicles sum to 0)")
+    if idle.sum() > MAX_FLEET:
+        raise ScenarioError(f"{source}: a fleet of {idle.sum():,} vehicles is more than {MAX_FLEET:,} (2**24), the "
+                            "most whose counts stay exact in float32")
     if rate[:steps].sum() <= 0:
         raise ScenarioError(f"{source}: no demand in the episode window (steps 0..{steps - 1})")
     if adjacency is None:
@@ -200,7 +243,7 @@ def make_scenario(
         expected_revenue=jnp.asarray((rate * price).sum(-1), f32),
         steps=int(steps),
         queue_length=queue_length,
-        poisson_terms=poisson_terms(float(rate.max())),
+        poisson=poisson_plan(float(rate.max())),
     )
 
 
@@ -287,8 +330,8 @@ def stack(scenarios: Sequence[Scenario]) -> Scenario:
     padded = [_pad_horizon(pad(s, n), h) for s in scenarios]
     # Static sizes must agree for one treedef: take the largest (always safe).
     q = max(s.queue_length for s in padded)
-    k = max(s.poisson_terms for s in padded)
-    padded = [s.replace(queue_length=q, poisson_terms=k) for s in padded]
+    plan = functools.reduce(PoissonPlan.merge, (s.poisson for s in padded))
+    padded = [s.replace(queue_length=q, poisson=plan) for s in padded]
     return jax.tree.map(lambda *xs: jnp.stack(xs), *padded)
 
 

@@ -256,7 +256,7 @@ def mpc_episode(
     """
     reset_key, _ = split_episode_key(key, scenario.steps)  # rollout's split: the reset key is the demand key
     host = to_numpy(scenario)
-    requests_all = np.asarray(episode_requests(reset_key, scenario.demand_rate, scenario.poisson_terms))
+    requests_all = np.asarray(episode_requests(reset_key, scenario.demand_rate, scenario.poisson))
     requests_dev = jnp.asarray(requests_all, jnp.int32)
     c = float(host["cost_per_step"])
     price = host["price"].astype(np.float64)

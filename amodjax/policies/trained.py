@@ -2,8 +2,9 @@
 
 from __future__ import annotations
 
+from amodjax.core.env import EnvConfig
 from amodjax.core.episode import Policy
-from amodjax.policies.registry import PolicyContext, policy
+from amodjax.policies.registry import PolicyContext, policy, split_name
 
 
 @policy("checkpoint", argument="PATH")
@@ -14,3 +15,21 @@ def _checkpoint(context: PolicyContext, arg: str | None) -> Policy:
     if not arg:
         raise ValueError("checkpoint policies need a path: checkpoint:PATH")
     return policy_from_checkpoint(arg, context.env, context.scenario, context.action)[0]
+
+
+def trained_env_config(name: str) -> EnvConfig | None:
+    """The environment the policy ``name`` was trained in (``checkpoint:PATH``); None for other policies.
+
+    Raises ``FileNotFoundError`` / ``ValueError`` naming the file for a missing, unreadable or
+    pre-configuration checkpoint.
+    """
+    from amodjax.agents import checkpoint
+
+    base, arg = split_name(name)
+    if base != "checkpoint":
+        return None
+    file = checkpoint.resolve(arg)
+    meta = checkpoint.load_meta(file)
+    if "env" not in meta:
+        raise ValueError(f"{file} has no environment configuration (written by an older version): retrain it")
+    return EnvConfig.from_dict(meta["env"])

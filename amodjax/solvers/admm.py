@@ -9,6 +9,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from amodjax.core.sums import ordered_mean, ordered_sum
 from amodjax.solvers.common import INF, perturbed_cost, repair, sanitize
 from amodjax.solvers.registry import RebalancingSolver, register
 
@@ -34,7 +35,7 @@ def admm_relaxation(idle, desired, travel_time, mask=None, iterations=1000, rho=
     idle, desired, cost, mask = sanitize(idle, desired, travel_time, mask)
     n = idle.shape[0]
     arcs = mask[:, None] & mask[None, :]
-    scale = jnp.maximum(jnp.sum(idle) / jnp.maximum(jnp.sum(mask), 1), 1.0).astype(jnp.float32)
+    scale = jnp.maximum(jnp.sum(idle) / jnp.maximum(jnp.sum(mask), 1), 1.0)  # integer sums: exact.astype(jnp.float32)
     supply, demand = idle / scale, desired / scale
     cost = perturbed_cost(jnp.where(arcs, cost, 0.0), key, noise)
     q = cost / jnp.maximum(jnp.max(cost), 1e-6)
@@ -44,8 +45,9 @@ def admm_relaxation(idle, desired, travel_time, mask=None, iterations=1000, rho=
     a, br, bc = sigma + rho_x, rho_r, rho_c
 
     def solve(b):  # (a I + br R'R + bc C'C)^-1 b, closed form
-        mean = b.mean()
-        dr, dc = b.mean(1) - mean, b.mean(0) - mean
+        # Ordered sums: the iterates, hence the rounded flow, must not depend on the batch size.
+        mean = ordered_mean(b)
+        dr, dc = ordered_mean(b, 1) - mean, ordered_mean(b, 0) - mean
         rest = b - mean - dr[:, None] - dc[None, :]
         return (rest / a + dr[:, None] / (a + br * n) + dc[None, :] / (a + bc * n)
                 + mean / (a + (br + bc) * n))
@@ -59,7 +61,7 @@ def admm_relaxation(idle, desired, travel_time, mask=None, iterations=1000, rho=
         b = (sigma * x - q + (rho_r * zr - yr)[:, None] + (rho_c * zc - yc)[None, :]
              + rho_x * zx - yx)
         xt = solve(b)
-        tr, tc, tx = xt.sum(1), xt.sum(0), xt
+        tr, tc, tx = ordered_sum(xt, 1), ordered_sum(xt, 0), xt
         x = alpha * xt + (1 - alpha) * x
         hr = alpha * tr + (1 - alpha) * zr
         hc = alpha * tc + (1 - alpha) * zc

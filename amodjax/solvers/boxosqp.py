@@ -1,15 +1,24 @@
-"""``boxosqp``: ``jaxopt.BoxOSQP`` on the LP relaxation of the transportation problem, then repair."""
+"""``boxosqp``: ``jaxopt.BoxOSQP`` on the LP relaxation of the transportation problem, then repair.
+
+Batched, the relaxation runs one instance at a time (``jax.custom_batching.sequential_vmap``):
+BoxOSQP's conjugate-gradient and residual reductions would otherwise vectorise differently
+at different batch sizes and round to different flows, and an episode's result must not
+depend on how many episodes run beside it.
+"""
 
 from __future__ import annotations
 
+import functools
+
 import jax.numpy as jnp
+from jax.custom_batching import sequential_vmap
 
 from amodjax.solvers.admm import split_tie_break_key
 from amodjax.solvers.common import INF, perturbed_cost, repair
 from amodjax.solvers.registry import RebalancingSolver, register
 
 
-def _boxosqp_relaxation(idle, desired, cost, mask, iterations, tol, key, noise):
+def _boxosqp_relaxation(idle, desired, cost, mask, key, *, iterations, tol, noise):
     """``jaxopt.BoxOSQP`` on the same transportation relaxation; (N, N) fractional plan."""
     from jaxopt import BoxOSQP
 
@@ -37,5 +46,6 @@ def solve(idle, desired, cost, mask, key, solver: RebalancingSolver):
     """Integer flow (N, N): BoxOSQP relaxation, ``floor``, then :func:`repair`."""
     key, repair_key = split_tie_break_key(key)
     budget = 4000 if solver.iterations is None else solver.iterations
-    plan = _boxosqp_relaxation(idle, desired, cost, mask, budget, solver.tol, key, solver.noise)
+    relaxation = functools.partial(_boxosqp_relaxation, iterations=budget, tol=solver.tol, noise=solver.noise)
+    plan = sequential_vmap(relaxation)(idle, desired, cost, mask, key)
     return repair(jnp.floor(plan + 1e-2), idle, desired, cost, mask, repair_key, solver.repair_rounds)

@@ -150,16 +150,37 @@ def test_evaluate_loads_the_trained_checkpoint(tmp_path):
     assert result["reward"]["mean"] == pytest.approx(summary["final_eval"]["policy"]["reward"]["mean"], rel=1e-6)
 
 
-def test_a_checkpoint_refuses_another_environment_naming_the_field(tmp_path):
+def test_a_checkpoint_runs_in_its_own_environment_and_refuses_another_naming_the_field(tmp_path, capsys,
+                                                                                      monkeypatch):
+    """The library refuses a different environment; evaluate.py adopts the checkpoint's unless told
+    otherwise, and an explicit option that contradicts it is an error naming the field."""
     from amodjax.agents.a2c import policy_from_checkpoint
     from amodjax.core.env import EnvConfig
 
-    run = _train(tmp_path, "run", "--matching-objective", "profit")
+    run = _train(tmp_path, "run", "--matching-objective", "profit", "--no-clip")
     with pytest.raises(ValueError, match="matching_objective: 'profit' vs 'price'"):
         policy_from_checkpoint(run, AMoDEnv(), CITY)
     with pytest.raises(ValueError, match="lookahead: 10 vs 5"):
-        policy_from_checkpoint(run, AMoDEnv(EnvConfig(matching_objective="profit", lookahead=5)), CITY)
-    policy_from_checkpoint(run, AMoDEnv(EnvConfig(matching_objective="profit")), CITY)  # the same: loads
+        policy_from_checkpoint(run, AMoDEnv(EnvConfig(matching_objective="profit", clip_matching_reward=False,
+                                                      lookahead=5)), CITY)
+    common = ["--scenario", "grid2x2", "--steps", "4", "--policy", f"checkpoint:{run}", "ed", "--episodes", "2",
+              "--batch", "2"]
+    out = tmp_path / "eval.json"
+    assert evaluate.main([*common, "--out", str(out)]) == 0
+    assert "matching_objective: 'price' vs 'profit'" in capsys.readouterr().out  # said, not silent
+    for row in json.loads(out.read_text())["results"]:  # ED too: the rows stay paired
+        assert (row["env"]["matching_objective"], row["env"]["clip_matching_reward"]) == ("profit", False)
+    assert evaluate.main([*common[:-5], "--episodes", "1", "--matching-objective", "profit"]) == 0  # agrees
+    capsys.readouterr()
+    assert evaluate.main([*common, "--clip"]) == 2
+    err = capsys.readouterr().err
+    assert "clip_matching_reward: False vs True" in err and "leave the option out" in err
+    # Two checkpoints of different environments in one sweep: refused (their rows would not pair).
+    envs = {"checkpoint:a": EnvConfig(), "checkpoint:b": EnvConfig(lookahead=5), "ed": None}
+    monkeypatch.setattr(evaluate, "trained_env_config", envs.get)
+    with pytest.raises(ValueError, match="checkpoint:a and checkpoint:b were trained in different environments "
+                                         r"\(lookahead: 10 vs 5\)"):
+        evaluate.sweep_env_config(evaluate.parse_args(["--policy", "checkpoint:a", "ed", "checkpoint:b"]))
 
 
 def test_a_cnn_checkpoint_refuses_another_grid_with_the_same_size(tmp_path):

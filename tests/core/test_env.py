@@ -203,7 +203,7 @@ def test_jax_env_agrees_with_numpy_reference_on_kpis(policy_name, data_dir):
     env = E.AMoDEnv(E.EnvConfig(solver=RebalancingSolver(backend="highs")))
     key = jax.random.key(4)
     infos = jax.jit(lambda k: rollout(env, policy, k, scenario))(key)
-    demand = np.asarray(episode_requests(jax.random.split(key)[0], scenario.demand_rate, scenario.poisson_terms))
+    demand = np.asarray(episode_requests(jax.random.split(key)[0], scenario.demand_rate, scenario.poisson))
     host = dict(to_numpy(scenario), steps=scenario.steps)
     ref = run_episode(host, demand, ref_policy)
     for k in ("served_demand", "revenue", "trip_cost", "matching_reward", "rebalancing_cost", "reward"):

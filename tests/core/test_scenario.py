@@ -8,8 +8,11 @@ import json
 import numpy as np
 import pytest
 
+from amodjax.cities import load_scenario
 from amodjax.cities.city_json import city_arrays, load_city, read_json
 from amodjax.cities.presets import PRESETS, preset
+from amodjax.cities.synthetic import grid_city
+from amodjax.core import scenario as scenario_module
 from amodjax.core.scenario import ScenarioError, grid_adjacency, pad, select_regions, stack, to_numpy
 
 GOLDEN = {
@@ -73,6 +76,8 @@ def _broken(doc, mutate):
         (lambda d: d.update(totalAcc=[{"hour": 3, "acc": 100}]), "no totalAcc record for hour 19"),
         (lambda d: d.update(rebTime=[r for r in d["rebTime"] if not (r["origin"] == 0 and r["destination"] == 1)]),
          "no rebTime record for hour 19, origin 0, destination 1"),
+        (lambda d: d.update(topology_graph=None), "'topology_graph' must be a list of"),
+        (lambda d: [r.update(demand=1e300) for r in d["demand"]], "is above 1e+05 requests per step"),
     ],
 )
 def test_malformed_file_names_file_record_and_problem(brooklyn_json, tmp_path, mutate, message):
@@ -81,6 +86,21 @@ def test_malformed_file_names_file_record_and_problem(brooklyn_json, tmp_path, m
     with pytest.raises(ScenarioError) as err:
         load_city(path, 9, 19, 3, 0.5, 20)
     assert "bad.json" in str(err.value) and message in str(err.value)
+
+
+def test_a_city_too_big_for_memory_is_refused_before_allocating(monkeypatch):
+    monkeypatch.setattr(scenario_module, "available_memory", lambda: 2**30)
+    with pytest.raises(ScenarioError, match=r"grid_city\(200x200, T=20\): 40000 regions x 40 demand steps need about "
+                                            r"4,768\.4 GiB .* more than the 1\.0 GiB available"):
+        load_scenario("grid200x200")
+    with pytest.raises(ScenarioError, match=r"3000 regions x 40 demand steps"):
+        load_scenario("star3000")
+    assert load_scenario("grid8x8").num_regions == 64  # 0.01 GiB: fits
+
+
+def test_a_fleet_whose_counts_are_not_exact_in_float32_is_refused():
+    with pytest.raises(ScenarioError, match=r"a fleet of 268,435,456 vehicles is more than 16,777,216"):
+        grid_city(4, 4, vehicles_per_region=2**24)
 
 
 def test_empty_demand_window_is_an_error(data_dir):

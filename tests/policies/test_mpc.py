@@ -87,7 +87,7 @@ def test_vehicles_conserved_and_decisions_feasible(city, episodes):
     fleet = int(city.fleet_size)
     reb_time = np.asarray(city.rebalancing_time)
     for b, key in enumerate(keys):
-        requests = np.asarray(episode_requests(jax.random.split(key)[0], city.demand_rate, city.poisson_terms))
+        requests = np.asarray(episode_requests(jax.random.split(key)[0], city.demand_rate, city.poisson))
         assert (mpc["fleet"][b] == fleet).all()
         served, flow, idle = mpc["served"][b], mpc["rebalancing_flow"][b], mpc["idle"][b]
         assert served.dtype.kind == flow.dtype.kind == "i"

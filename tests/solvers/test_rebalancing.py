@@ -262,3 +262,33 @@ def test_a_new_backend_is_one_registered_function():
         solvers.BACKENDS.pop("nearest_first")
     with pytest.raises(ValueError, match="unknown rebalancing backend 'nearest_first'"):
         RebalancingSolver("nearest_first")
+
+
+
+# XLA's CPU reductions change order from a batch of 16 on (measured: a (B, 16, 16) mean is
+# bitwise equal to the unbatched one for B <= 12 only), so the batches below are 16.
+@pytest.mark.parametrize("backend", ["ssp", "admm"])
+def test_an_episode_does_not_depend_on_how_many_run_beside_it(backend):
+    """Per-episode results are bitwise the same at batch 1 and batch 16 (were 16 of 32 apart for admm)."""
+    import amodjax
+
+    env, scenario = amodjax.make("grid4x4", steps=8, solver=backend)
+    apart = amodjax.evaluate("ed", env, scenario, episodes=16, batch=1, seed=0)["per_episode"]
+    together = amodjax.evaluate("ed", env, scenario, episodes=16, batch=16, seed=0)["per_episode"]
+    for kpi in ("reward", "served_demand", "rebalancing_cost", "revenue"):
+        np.testing.assert_array_equal(apart[kpi], together[kpi], err_msg=kpi)
+
+
+@pytest.mark.parametrize("backend", ["admm", "boxosqp"])
+def test_a_relaxed_flow_does_not_depend_on_the_batch(backend):
+    rng = np.random.default_rng(0)
+    b, n = 16, 16
+    idle = jnp.asarray(rng.integers(0, 20, (b, n)))
+    desired = jnp.asarray(rng.integers(0, 20, (b, n)))
+    travel = jnp.asarray(rng.integers(1, 6, (n, n)))
+    keys = jax.random.split(jax.random.key(0), b)
+    solver = RebalancingSolver(backend)
+    solve = jax.jit(jax.vmap(lambda i, d, k: rebalance(i, d, travel, None, k, solver)))
+    together = np.asarray(solve(idle, desired, keys))
+    apart = np.concatenate([np.asarray(solve(idle[i : i + 1], desired[i : i + 1], keys[i : i + 1])) for i in range(b)])
+    np.testing.assert_array_equal(together, apart)
