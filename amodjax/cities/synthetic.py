@@ -18,7 +18,12 @@ from __future__ import annotations
 import numpy as np
 
 from amodjax.core.scenario import (
-    Scenario, ScenarioError, check_fits_in_memory, grid_adjacency, grid_coords, make_scenario,
+    Scenario,
+    ScenarioError,
+    check_fits_in_memory,
+    grid_adjacency,
+    grid_coords,
+    make_scenario,
 )
 
 # ---------------------------------------------------------------------------- validation

@@ -20,11 +20,14 @@ import time
 from pathlib import Path
 
 from amodjax.cli.options import (
-    add_scenario_args, env_config_from_args, explicit_env_options, scenario_from_args, seed_arg,
+    add_scenario_args,
+    env_config_from_args,
+    explicit_env_options,
+    scenario_from_args,
+    seed_arg,
 )
 from amodjax.configs import differences
-from amodjax.core.env import EnvConfig
-from amodjax.core.env import AMoDEnv
+from amodjax.core.env import AMoDEnv, EnvConfig
 from amodjax.core.episode import ACTION_MODES
 from amodjax.core.scenario import ScenarioError
 from amodjax.eval.evaluation import summarize

@@ -9,7 +9,13 @@ import pytest
 from scipy import stats
 
 from amodjax.core.demand import (
-    MAX_RATE, SERIES_MAX_RATE, cell_uniform, poisson_plan, poisson_terms, requests_at, sample_poisson,
+    MAX_RATE,
+    SERIES_MAX_RATE,
+    cell_uniform,
+    poisson_plan,
+    poisson_terms,
+    requests_at,
+    sample_poisson,
 )
 from amodjax.core.scenario import ScenarioError, make_scenario
 
