@@ -4,12 +4,21 @@ Usage: ``python benchmarks/bench_rebalancing.py [--quick]``.  Prints one markdow
 (backend x N x batch): microseconds per instance (compile excluded, median of repeats,
 ``block_until_ready``) and the relative objective gap ``(obj - opt) / max(opt, 1)``
 against the exact optimum (:func:`amodjax.solvers.exact.rebalancing_lp`) on a sample.
+
+One configuration, as a stable contract for checks (HiGHS timed in the same run on the same
+instances; ``certified`` = instances whose flow passes the LP-duality certificate of
+:mod:`amodjax.solvers.certificate`, with duals from the ``pd`` backend)::
+
+    python benchmarks/bench_rebalancing.py --n N --batch B --backend NAME|default \
+        [--instances realistic|heavy] --json OUT
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import time
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -20,6 +29,7 @@ from amodjax.solvers.exact import rebalancing_lp
 
 BACKENDS = {
     "ssp (default)": RebalancingSolver(),
+    "pd (exact primal-dual)": RebalancingSolver("pd"),
     "admm (1000 it)": RebalancingSolver("admm", iterations=1000),
     "boxosqp (4000 it)": RebalancingSolver("boxosqp", iterations=4000),
     "highs": RebalancingSolver("highs"),
@@ -41,8 +51,25 @@ def random_instance(rng, n):
     return idle, desired, t.astype(np.int32)
 
 
-def make_batch(rng, n, batch):
-    inst = [random_instance(rng, n) for _ in range(batch)]
+def realistic_instance(rng, n):
+    """A city step: a few idle vehicles per region (Poisson, mean 2-10), desired counts from a
+    noisy share of the fleet, integer travel times in steps on a grid-like city (1-2 steps per
+    block) with a tenth of the pairs slower than the detour (triangle-inequality violations)."""
+    side = int(np.ceil(np.sqrt(n)))
+    rc = np.stack(np.divmod(np.arange(n), side), -1)
+    t = np.maximum(1, np.abs(rc[:, None] - rc[None]).sum(-1) * rng.integers(1, 3))
+    t = t + (rng.random((n, n)) < 0.1) * rng.integers(1, 4, (n, n))
+    np.fill_diagonal(t, 0)
+    idle = rng.poisson(rng.uniform(2, 10), n)
+    desired = np.floor(rng.dirichlet(np.full(n, 2.0)) * idle.sum()).astype(int)
+    return idle, desired, t.astype(np.int32)
+
+
+INSTANCES = {"heavy": random_instance, "realistic": realistic_instance}
+
+
+def make_batch(rng, n, batch, kind="heavy"):
+    inst = [INSTANCES[kind](rng, n) for _ in range(batch)]
     return tuple(jnp.asarray(np.stack(a)) for a in zip(*inst, strict=True))
 
 
@@ -56,6 +83,8 @@ def skip_reason(name, n, batch, quick):
         return "host callback runs sequentially: per-instance time = batch 1"
     if name.startswith("admm") and n > 16 and batch > 1:
         return "admm is not accurate beyond N=16 (see batch 1)"
+    if name.startswith("pd") and n * n * batch > 100 * 100 * 256:
+        return "minutes on 2 cores; see the smaller batches"
     if name.startswith("ssp") and n * n * batch > 64 * 64 * 1024:
         return "minutes on 2 cores; per-instance time is flat in the batch at this N (see smaller batches)"
     if name.startswith("admm") and n >= 400:
@@ -75,10 +104,57 @@ def time_per_instance(fn, args, batch, repeats):
     return 1e6 * float(np.median(times)) / batch
 
 
+def contract(args) -> dict:
+    """One (n, batch, backend, instances) measurement with HiGHS beside it on the same instances."""
+    from amodjax.solvers.certificate import certify
+    from amodjax.solvers.common import sanitize
+    from amodjax.solvers.primal_dual import primal_dual
+
+    backend = RebalancingSolver().backend if args.backend == "default" else args.backend
+    solver = RebalancingSolver(backend)
+    rng = np.random.default_rng(args.seed)
+    idle, desired, t = make_batch(rng, args.n, args.batch, args.instances)
+    mask = jnp.ones(idle.shape, bool)
+    keys = jax.random.split(jax.random.PRNGKey(0), args.batch)
+    fn = jax.jit(jax.vmap(lambda i, d, tt, m, k: rebalance(i, d, tt, m, k, solver)))
+    us = time_per_instance(fn, (idle, desired, t, mask, keys), args.batch, args.repeats)
+    flow = fn(idle, desired, t, mask, keys)
+    duals = jax.jit(jax.vmap(lambda i, d, tt, m: primal_dual(*sanitize(i, d, tt, m), 4 * args.n)))(
+        idle, desired, t, mask)
+    cert = jax.vmap(certify)(flow, idle, desired, t, mask, duals.u, duals.v)
+    check = min(args.batch, args.check)
+    highs = RebalancingSolver("highs")
+    one = jax.jit(jax.vmap(lambda i, d, tt, m, k: rebalance(i, d, tt, m, k, highs)))
+    sub = tuple(a[:check] for a in (idle, desired, t, mask, keys))
+    highs_us = time_per_instance(one, sub, check, 1)
+    optimum = np.array([rebalancing_lp(*(np.asarray(a[b]) for a in (idle, desired, t)))[1] for b in range(check)])
+    gap = (np.asarray(flow_cost(flow[:check], t[:check])) - optimum) / np.maximum(optimum, 1)
+    return {"n": args.n, "batch": args.batch, "backend": backend, "instances": args.instances,
+            "us_per_instance": us, "highs_us_per_instance": highs_us,
+            "gap_median": float(np.median(gap)), "gap_max": float(gap.max()), "gap_instances": check,
+            "certified": int(np.asarray(cert["optimal"]).sum()), "solved": args.batch,
+            "pd_phases_max": int(np.asarray(duals.phases).max()),
+            "pd_budget_exhausted": int(np.asarray(duals.exhausted).sum())}
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="small sizes only (< 1 min)")
+    parser.add_argument("--n", type=int, help="one configuration (the contract): regions")
+    parser.add_argument("--batch", type=int, default=1, help="instances solved in one vmapped call")
+    parser.add_argument("--backend", default="default", help="a registered backend or 'default'")
+    parser.add_argument("--instances", choices=sorted(INSTANCES), default="heavy")
+    parser.add_argument("--json", type=str, help="write the contract's result here")
+    parser.add_argument("--check", type=int, default=32, help="instances compared with HiGHS (and timed for it)")
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
+    if args.n is not None:
+        result = contract(args)
+        print(json.dumps(result, indent=2))
+        if args.json:
+            Path(args.json).write_text(json.dumps(result, indent=2))
+        return
     sizes = (16, 64) if args.quick else (16, 64, 100, 400)
     batches = (1, 256) if args.quick else (1, 256, 1024)
     rng = np.random.default_rng(0)

@@ -16,6 +16,7 @@ from amodjax.solvers.exact import rebalancing_lp
 
 FAST = {
     "ssp": RebalancingSolver(),
+    "pd": RebalancingSolver("pd"),
     "admm": RebalancingSolver("admm", iterations=300),
     "boxosqp": RebalancingSolver("boxosqp", iterations=200),
     "highs": RebalancingSolver("highs"),
@@ -121,12 +122,12 @@ def test_every_backend_feasible(solvers, backend):
     flow = solvers[backend](idle, desired, t, mask, keys)
     for b in range(idle.shape[0]):
         check_feasible(flow[b], idle[b], desired[b], mask[b])
-        if backend in ("ssp", "highs"):  # exact backends: also optimal
+        if backend in ("ssp", "pd", "highs"):  # exact backends: also optimal
             opt = exact_on_real(idle[b], desired[b], t[b], mask[b])
             assert float(flow_cost(flow[b], t[b])) == pytest.approx(opt)
 
 
-@pytest.mark.parametrize("backend", ["ssp", "highs"])
+@pytest.mark.parametrize("backend", ["ssp", "pd", "highs"])
 @pytest.mark.parametrize("n", [1, 2])
 def test_tiny_shapes(solvers, backend, n):
     rng = np.random.default_rng(n)

@@ -1,0 +1,214 @@
+"""``pd``: an exact primal-dual (Hungarian-style) min-cost flow for the transportation problem.
+
+The problem (``exact.rebalancing_lp``, in transportation form): ``x_ij >= 0`` vehicles of
+region ``i`` end in region ``j`` (``x_ii`` stay, free), row sums ``= idle``, column sums
+``>= desired``, cost ``sum c_ij x_ij``; triangle-inequality violations are allowed.
+
+Start from ``x_ii = min(idle_i, desired_i)`` (optimal for its flow value with zero
+potentials).  Then each *phase*:
+
+1. shortest residual distances from every row with spare vehicles, in reduced costs
+   ``c_ij + p_i - q_j >= 0`` (dense Bellman-Ford; backward arcs, where ``x_ij > 0``, have
+   reduced cost 0), with a shortest-path tree;
+2. every column with a deficit at the nearest distance ``D`` asks for its deficit; requests
+   are summed up the tree (capped by backward-arc flows and the roots' spare vehicles) and
+   grants are passed down in index order: a maximum flow *within the tree*, so one phase
+   serves many columns at once, not one path per Bellman-Ford as ``ssp`` does;
+3. potentials rise by ``min(distance, D)`` (the primal-dual update: every residual arc keeps a
+   reduced cost >= 0, the tree's arcs 0).
+
+Each phase moves at least one vehicle and saturates a source, a deficit or a backward arc;
+with integer travel times the nearest distance takes few distinct values, so the number of
+phases stays small.  The loop ends when every deficit is met (or on the ``iterations``
+budget of phases, default ``4 N``, after which :func:`~amodjax.solvers.common.repair`
+completes the flow and the certificate below fails).  Integral without rounding,
+deterministic, vmappable (``while_loop``).
+
+The final potentials are LP duals: ``u = -p`` (rows), ``v = q`` (columns); with them
+:func:`amodjax.solvers.certificate.certify` proves the flow optimal per instance by
+complementary slackness.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from amodjax.solvers.common import INF, repair
+from amodjax.solvers.registry import RebalancingSolver, register
+
+
+class PrimalDualResult(NamedTuple):
+    """flow (N, N) int32 off-diagonal; u, v (N,) LP duals; phases () int32; exhausted () bool."""
+
+    flow: jax.Array
+    u: jax.Array
+    v: jax.Array
+    phases: jax.Array
+    exhausted: jax.Array
+
+
+def _min_and_first_argmin(a, axis):
+    """``(a.min(axis), a.argmin(axis))``: two plain reductions, ~2.5x faster than XLA CPU's argmin."""
+    best = a.min(axis)
+    index = jnp.arange(a.shape[axis], dtype=jnp.int32)
+    index = index[:, None] if axis == 0 else index[None, :]
+    first = jnp.where(a == jnp.expand_dims(best, axis), index, a.shape[axis]).min(axis)
+    return best, jnp.minimum(first, a.shape[axis] - 1)
+
+
+def _shortest_tree(rc, has_flow, spare, real):
+    """Distances and a shortest-path tree in the residual graph (reduced costs ``rc`` >= 0).
+
+    Rows with spare vehicles are the roots (distance 0).  Forward arcs row i -> column j cost
+    ``rc_ij``; backward arcs column j -> row i (where ``has_flow``) cost 0.  Predecessors
+    change only on a strict improvement, so they form a tree.  Returns (d_row, d_col, pred_row
+    (column or -1 at a root / unreached), pred_col (row)).
+    """
+    n = spare.shape[0]
+    d_row = jnp.where((spare > 0) & real, 0.0, INF)
+    d_col = jnp.full(n, INF)
+    pred_row = jnp.full(n, -1, jnp.int32)
+    pred_col = jnp.full(n, -1, jnp.int32)
+    back = jnp.where(has_flow, 0.0, INF)
+
+    def relax(carry):
+        d_row, d_col, pred_row, pred_col, _ = carry
+        cand = d_row[:, None] + rc  # (row, col)
+        best, arg = _min_and_first_argmin(cand, 0)
+        better_c = best < d_col
+        d_col = jnp.where(better_c, best, d_col)
+        pred_col = jnp.where(better_c, arg, pred_col)
+        cand = back + d_col[None, :]  # (row, col): reach row i from column j
+        best, arg = _min_and_first_argmin(cand, 1)
+        better_r = best < d_row
+        d_row = jnp.where(better_r, best, d_row)
+        pred_row = jnp.where(better_r, arg, pred_row)
+        return d_row, d_col, pred_row, pred_col, jnp.any(better_c) | jnp.any(better_r)
+
+    carry = jax.lax.while_loop(lambda c: c[4], relax, (d_row, d_col, pred_row, pred_col, jnp.bool_(True)))
+    return carry[:4]
+
+
+def _sibling_prefix(parent, amount):
+    """For each node, the total ``amount`` (>= 0) of its earlier siblings (same ``parent``, lower index).
+
+    Sorted by (parent, index), a segmented exclusive cumulative sum: O(N log N), where the dense
+    (N, N) cumulative sum costs ~0.6 ms at N = 400 on XLA CPU.
+    """
+    n = parent.shape[0]
+    order = jnp.lexsort((jnp.arange(n), parent))
+    sorted_amount = amount[order]
+    before = jnp.cumsum(sorted_amount) - sorted_amount
+    sorted_parent = parent[order]
+    start = jnp.concatenate([jnp.ones(1, bool), sorted_parent[1:] != sorted_parent[:-1]])
+    segment_base = jax.lax.cummax(jnp.where(start, before, 0))  # ``before`` is non-decreasing
+    return jnp.zeros_like(amount).at[order].set(before - segment_base)
+
+
+def _tree_flow(x, spare, own, pred_row, pred_col, reached_col):
+    """Maximum flow within the tree from its roots to the requesting columns; the new (x, spare, own).
+
+    Up: a column's request is its own plus its child rows' capped requests; a row's request
+    is its child columns' requests, capped by its backward arc's flow (or, at a root, its
+    spare vehicles).  Down: each node serves its own request first, then its children in
+    index order.
+    """
+    n = spare.shape[0]
+    idx = jnp.arange(n)
+    root = pred_row < 0
+    cap_row = jnp.where(root, spare, x[idx, jnp.maximum(pred_row, 0)])
+    col_parent = jnp.where(reached_col, pred_col, -1)
+    row_parent = jnp.where(root, -1, pred_row)
+
+    def up(carry):
+        tot_col, _, _ = carry
+        req_row = jnp.zeros(n, x.dtype).at[jnp.maximum(col_parent, 0)].add(jnp.where(col_parent >= 0, tot_col, 0))
+        up_row = jnp.minimum(req_row, cap_row)
+        new_col = own + jnp.zeros(n, x.dtype).at[jnp.maximum(row_parent, 0)].add(jnp.where(row_parent >= 0, up_row, 0))
+        return new_col, up_row, jnp.any(new_col != tot_col)
+
+    tot_col, up_row, _ = jax.lax.while_loop(lambda c: c[2], up, (own, jnp.zeros(n, x.dtype), jnp.bool_(True)))
+    col_prefix = _sibling_prefix(col_parent, tot_col)  # among the columns of one row
+    row_prefix = _sibling_prefix(row_parent, up_row)  # among the rows of one column
+
+    def down(carry):
+        grant_row, _, _ = carry
+        g = grant_row[jnp.maximum(col_parent, 0)]
+        grant_col = jnp.where(col_parent >= 0, jnp.clip(g - col_prefix, 0, tot_col), 0)
+        left = grant_col - jnp.minimum(own, grant_col)  # after the column's own deficit
+        from_col = jnp.clip(left[jnp.maximum(row_parent, 0)] - row_prefix, 0, up_row)
+        new_row = jnp.where(root, up_row, jnp.where(row_parent >= 0, from_col, 0))
+        return new_row, grant_col, jnp.any(new_row != grant_row)
+
+    init = (jnp.where(root, up_row, 0), jnp.zeros(n, x.dtype), jnp.bool_(True))
+    grant_row, grant_col, _ = jax.lax.while_loop(lambda c: c[2], down, init)
+    served = jnp.minimum(own, grant_col)
+    x = x.at[jnp.maximum(col_parent, 0), idx].add(jnp.where(col_parent >= 0, grant_col, 0))  # forward arcs
+    x = x.at[idx, jnp.maximum(row_parent, 0)].add(-jnp.where(row_parent >= 0, grant_row, 0))  # backward arcs
+    return x, spare - jnp.where(root, grant_row, 0), served
+
+
+def _direct_fill(x, spare, want, arcs, rounds):
+    """Greedy flow on admissible direct arcs ``arcs`` (N, N) from rows' ``spare`` to columns' ``want``.
+
+    Each round every column claims from its admissible rows in index order up to its want,
+    and every row grants its claims in column order up to its spare; a few rounds settle most
+    of a level, the tree flow takes the rest.  Returns (x, spare, want left).
+    """
+    for _ in range(rounds):
+        offer = jnp.where(arcs, spare[:, None], 0)
+        claim = jnp.clip(want[None, :] - (jnp.cumsum(offer, 0) - offer), 0, offer)
+        give = jnp.clip(spare[:, None] - (jnp.cumsum(claim, 1) - claim), 0, claim)
+        x = x + give
+        spare = spare - give.sum(1)
+        want = want - give.sum(0)
+    return x, spare, want
+
+
+def primal_dual(idle, desired, cost, mask, max_phases: int, direct_rounds: int = 2) -> PrimalDualResult:
+    """Exact min-cost rebalancing on sanitised inputs (see the module docstring); vmappable."""
+    n = idle.shape[0]
+    eye = jnp.eye(n, dtype=bool)
+    arcs = mask[:, None] & mask[None, :]
+    cost = jnp.where(arcs, jnp.where(eye, 0.0, cost), INF).astype(jnp.float32)
+    stay = jnp.minimum(idle, desired)
+    x = jnp.where(eye, stay[:, None], 0).astype(jnp.int32)
+    p, q = jnp.zeros(n, jnp.float32), jnp.zeros(n, jnp.float32)
+
+    def more(c):
+        k, _, _, deficit, _, _, moved = c
+        return (k < max_phases) & jnp.any(deficit > 0) & moved
+
+    def phase(c):
+        k, x, spare, deficit, p, q, _ = c
+        rc = cost + p[:, None] - q[None, :]
+        d_row, d_col, pred_row, pred_col = _shortest_tree(rc, x > 0, spare, mask)
+        nearest = jnp.min(jnp.where(deficit > 0, d_col, INF))
+        found = nearest < INF  # always, for sanitised inputs (sum(desired) <= sum(idle))
+        sink = (deficit > 0) & (d_col <= nearest) & found
+        level = jnp.where(found, nearest, 0.0)
+        p = p + jnp.minimum(d_row, level)
+        q = q + jnp.minimum(d_col, level)
+        # Direct arcs spare row -> nearest sink are now admissible (reduced cost 0): fill them
+        # greedily, many rows per sink, then route what is left along the tree.
+        direct = (cost + p[:, None] - q[None, :] <= 0.0) & (spare > 0)[:, None] & sink[None, :]
+        x, spare, left = _direct_fill(x, spare, jnp.where(sink, deficit, 0), direct, direct_rounds)
+        x, spare, served = _tree_flow(x, spare, left, pred_row, pred_col, d_col < INF)
+        new_deficit = deficit - (jnp.where(sink, deficit, 0) - left) - served
+        return k + 1, x, spare, new_deficit, p, q, jnp.any(new_deficit != deficit)
+
+    init = (jnp.int32(0), x, idle - stay, desired - stay, p, q, jnp.bool_(True))
+    k, x, _, deficit, p, q, _ = jax.lax.while_loop(more, phase, init)
+    flow = jnp.where(eye, 0, x)
+    return PrimalDualResult(flow, -p, q, k, jnp.any(deficit > 0))
+
+
+@register("pd")
+def solve(idle, desired, cost, mask, key, solver: RebalancingSolver):
+    """Exact integral flow (N, N) for sanitised inputs; ``key`` is unused (deterministic)."""
+    budget = 4 * idle.shape[0] if solver.iterations is None else solver.iterations
+    result = primal_dual(idle, desired, cost, mask, budget)
+    return repair(result.flow, idle, desired, cost, mask, None, solver.repair_rounds)

@@ -1,0 +1,31 @@
+#!/usr/bin/env bash
+# The rebalancing benchmark contract at the sizes of issue 8, for the exact backends ssp and pd,
+# on heavy (50-100 vehicles per region) and realistic (2-10) instances; one JSON per run in
+# benchmarks/results/ and a markdown table on stdout.  ~15 min on 2 cores.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+PY=${PYTHON:-python}
+out=benchmarks/results
+mkdir -p "$out"
+for kind in heavy realistic; do
+  for cfg in "16 1024" "64 256" "100 256" "400 1"; do
+    set -- $cfg
+    for backend in ssp pd; do
+      check=32; [ "$1" = 400 ] && check=20
+      [ "$1" = 400 ] && [ "$backend" = ssp ] && check=1  # ssp takes ~6 s per N=400 instance
+      "$PY" benchmarks/bench_rebalancing.py --n "$1" --batch "$2" --backend "$backend" --instances "$kind" \
+        --check "$check" --repeats 1 --json "$out/rebalancing_${backend}_n$1_b$2_${kind}.json" > /dev/null
+    done
+  done
+done
+"$PY" - <<'PYEOF'
+import json, pathlib
+rows = [json.loads(p.read_text()) for p in sorted(pathlib.Path("benchmarks/results").glob("rebalancing_*.json"))]
+rows.sort(key=lambda r: (r["instances"], r["n"], r["backend"]))
+print("| instances | N | batch | backend | us / instance | HiGHS us / instance | gap median / max (vs HiGHS, n) | certified | pd phases (max) |")
+print("|---|---|---|---|---|---|---|---|---|")
+for r in rows:
+    print(f"| {r['instances']} | {r['n']} | {r['batch']} | {r['backend']} | {r['us_per_instance']:,.1f} | "
+          f"{r['highs_us_per_instance']:,.0f} | {100*r['gap_median']:.3f}% / {100*r['gap_max']:.3f}% ({r['gap_instances']}) | "
+          f"{r['certified']}/{r['solved']} | {r['pd_phases_max']} |")
+PYEOF

@@ -1,0 +1,70 @@
+"""The exact ``pd`` backend: every instance it solves carries a proof of optimality, checked here."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from test_rebalancing import adversarial_instances, check_feasible, pad, random_instance
+
+from amodjax.solvers import flow_cost, sanitize
+from amodjax.solvers.certificate import certify
+from amodjax.solvers.exact import rebalancing_lp
+from amodjax.solvers.primal_dual import primal_dual
+
+_solve = jax.jit(jax.vmap(lambda i, d, t, m: primal_dual(*sanitize(i, d, t, m), 4 * i.shape[0])))
+_certify = jax.jit(jax.vmap(certify))
+
+
+def _instances(n):
+    rng = np.random.default_rng(n)
+    full = np.ones(n, bool)
+    inst = [(*p, full) for p in adversarial_instances(rng, n)]
+    inst += [(*random_instance(rng, n, k % 2 == 1, fleet), full) for k in range(6) for fleet in ((50, 100), (1, 6))]
+    inst.append(pad([5, -3, 2, 0], [10, 4, -1, 6], np.full((4, 4), 2), n))  # invalid inputs, padding
+    inst += [pad(*random_instance(rng, k, True, (0, 30)), n) for k in (1, 2, 5)]
+    return tuple(jnp.asarray(np.stack(a)) for a in zip(*inst, strict=True))
+
+
+@pytest.mark.parametrize("n", [6, 16, 40])
+def test_every_flow_is_certified_optimal_and_matches_highs(n):
+    """Adversarial, heavy and light fleets, triangle-inequality violations, padding, invalid inputs."""
+    idle, desired, t, mask = _instances(n)
+    result = _solve(idle, desired, t, mask)
+    cert = _certify(result.flow, idle, desired, t, mask, result.u, result.v)
+    assert bool(cert["optimal"].all()), {k: np.asarray(v) for k, v in cert.items()}
+    assert not bool(result.exhausted.any())
+    for b in range(idle.shape[0]):
+        check_feasible(result.flow[b], idle[b], desired[b], mask[b])
+        i_s, d_s, _, m_s = (np.asarray(a) for a in sanitize(idle[b], desired[b], t[b], mask[b]))
+        real = np.flatnonzero(m_s)
+        if real.size >= 2:
+            sub = np.ix_(real, real)
+            optimum = rebalancing_lp(i_s[real], d_s[real], np.asarray(t[b])[sub])[1]
+            assert float(flow_cost(result.flow[b], t[b])) == pytest.approx(optimum, abs=1e-6)
+
+
+def test_the_certificate_rejects_what_is_not_optimal():
+    idle, desired, t, mask = _instances(16)
+    result = _solve(idle, desired, t, mask)
+    b = 7  # a heavy random instance
+    args = (idle[b], desired[b], t[b], mask[b], result.u[b], result.v[b])
+    assert bool(certify(result.flow[b], *args)["optimal"])
+    out, inn = np.flatnonzero(np.asarray(result.flow[b]).sum(1)), np.flatnonzero(np.asarray(result.flow[b]).sum(0))
+    i, j = int(out[0]), int(np.setdiff1d(np.arange(16), [out[0]])[0])
+    detour = result.flow[b].at[i, j].add(1).at[j, i].add(1)  # feasible, but a costly round trip
+    assert not bool(certify(detour, *args)["optimal"])
+    short = result.flow[b].at[int(np.flatnonzero(np.asarray(result.flow[b]))[0] // 16), int(inn[0])].add(-1)
+    cert = certify(short, *args)  # one vehicle fewer where one is needed: infeasible
+    assert not bool(cert["optimal"]) and float(cert["primal"]) > 0
+    wrong_duals = certify(result.flow[b], *args[:4], result.u[b] + 1.0, result.v[b])
+    assert not bool(wrong_duals["optimal"])
+
+
+def test_deterministic_and_independent_of_the_batch():
+    idle, desired, t, mask = _instances(16)
+    together = _solve(idle, desired, t, mask)
+    apart = [_solve(idle[b : b + 1], desired[b : b + 1], t[b : b + 1], mask[b : b + 1]) for b in range(idle.shape[0])]
+    np.testing.assert_array_equal(np.asarray(together.flow), np.concatenate([np.asarray(a.flow) for a in apart]))
+    np.testing.assert_array_equal(np.asarray(together.flow), np.asarray(_solve(idle, desired, t, mask).flow))
