@@ -10,16 +10,18 @@ potentials).  Then each *phase*:
 1. shortest residual distances from every row with spare vehicles, in reduced costs
    ``c_ij + p_i - q_j >= 0`` (dense Bellman-Ford; backward arcs, where ``x_ij > 0``, have
    reduced cost 0), with a shortest-path tree;
-2. every column with a deficit at the nearest distance ``D`` asks for its deficit; requests
-   are summed up the tree (capped by backward-arc flows and the roots' spare vehicles) and
-   grants are passed down in index order: a maximum flow *within the tree*, so one phase
-   serves many columns at once, not one path per Bellman-Ford as ``ssp`` does;
-3. potentials rise by ``min(distance, D)`` (the primal-dual update: every residual arc keeps a
-   reduced cost >= 0, the tree's arcs 0).
+2. the potentials rise by ``min(distance, D)`` (``D``: the nearest distance of a column with
+   a deficit; the primal-dual update: every residual arc keeps a reduced cost >= 0, the tree's
+   and the nearest columns' direct arcs from spare rows become 0);
+3. flow moves on those zero-cost arcs only: first a greedy fill of the direct arcs (many rows
+   per column), then along the tree: every nearest column asks for what it still lacks,
+   requests are summed up the tree (capped by backward-arc flows and the roots' spare
+   vehicles) and grants are passed down in index order, a maximum flow *within the tree*. So
+   one phase serves many columns at once, not one path per Bellman-Ford as ``ssp`` does.
 
 Each phase moves at least one vehicle and saturates a source, a deficit or a backward arc;
-with integer travel times the nearest distance takes few distinct values, so the number of
-phases stays small.  The loop ends when every deficit is met (or on the ``iterations``
+with integer travel times the nearest distance takes few distinct values (measured phases:
+``benchmarks/RESULTS.md``).  The loop ends when every deficit is met (or on the ``iterations``
 budget of phases, default ``4 N``, after which :func:`~amodjax.solvers.common.repair`
 completes the flow and the certificate below fails).  Integral without rounding,
 deterministic, vmappable (``while_loop``).
@@ -41,7 +43,8 @@ from amodjax.solvers.registry import RebalancingSolver, register
 
 
 class PrimalDualResult(NamedTuple):
-    """flow (N, N) int32 off-diagonal; u, v (N,) LP duals; phases () int32; exhausted () bool."""
+    """flow (N, N) int32 off-diagonal; u, v (N,) LP duals; phases () int32; exhausted () bool
+    (the phase budget ran out)."""
 
     flow: jax.Array
     u: jax.Array
@@ -93,12 +96,14 @@ def _shortest_tree(rc, has_flow, spare, real):
 
 
 def _sibling_prefix(parent, amount):
-    """For each node, the total ``amount`` (>= 0) of its earlier siblings (same ``parent``, lower index).
-
-    Sorted by (parent, index), a segmented exclusive cumulative sum: O(N log N), where the dense
-    (N, N) cumulative sum costs ~0.6 ms at N = 400 on XLA CPU.
-    """
+    """For each node, the total ``amount`` (>= 0) of its earlier siblings (same ``parent``, lower index)."""
     n = parent.shape[0]
+    if n <= 64:  # a dense (N, N) one-hot cumulative sum: cheapest for small N under vmap
+        onehot = (parent[:, None] == jnp.arange(n)[None, :]) * amount[:, None]  # (node, parent)
+        before = jnp.cumsum(onehot, axis=0) - onehot
+        return jnp.take_along_axis(before, jnp.maximum(parent, 0)[:, None], axis=1)[:, 0]
+    # Sorted by (parent, index), a segmented exclusive cumulative sum: O(N log N) (the dense
+    # cumulative sum costs ~0.6 ms at N = 400 on XLA CPU).
     order = jnp.lexsort((jnp.arange(n), parent))
     sorted_amount = amount[order]
     before = jnp.cumsum(sorted_amount) - sorted_amount
@@ -108,29 +113,30 @@ def _sibling_prefix(parent, amount):
     return jnp.zeros_like(amount).at[order].set(before - segment_base)
 
 
-def _tree_flow(x, spare, own, pred_row, pred_col, reached_col):
-    """Maximum flow within the tree from its roots to the requesting columns; the new (x, spare, own).
+def _tree_grants(spare, own, cap_row, row_parent, col_parent):
+    """Maximum flow within a shortest-path tree from its roots to the requesting columns.
 
-    Up: a column's request is its own plus its child rows' capped requests; a row's request
-    is its child columns' requests, capped by its backward arc's flow (or, at a root, its
-    spare vehicles).  Down: each node serves its own request first, then its children in
-    index order.
+    ``row_parent`` (N,): the column whose backward arc reaches each row (-1 at a root or an
+    unreached row); ``col_parent`` (N,): the row whose forward arc reaches each column (-1:
+    unreached); ``cap_row``: a root's spare vehicles, else its backward arc's flow; ``own``:
+    each column's request.  Up: a column's total is its own request plus its child rows'
+    capped totals, a row's is its child columns' totals, capped.  Down: each node serves its
+    own request first, then its children in index order.  Returns (grant_row, grant_col,
+    served): what each row passes on (at a root: sends), what each column receives, and what
+    each column keeps.
     """
     n = spare.shape[0]
-    idx = jnp.arange(n)
-    root = pred_row < 0
-    cap_row = jnp.where(root, spare, x[idx, jnp.maximum(pred_row, 0)])
-    col_parent = jnp.where(reached_col, pred_col, -1)
-    row_parent = jnp.where(root, -1, pred_row)
+    root = row_parent < 0
+    dtype = spare.dtype
 
     def up(carry):
         tot_col, _, _ = carry
-        req_row = jnp.zeros(n, x.dtype).at[jnp.maximum(col_parent, 0)].add(jnp.where(col_parent >= 0, tot_col, 0))
+        req_row = jnp.zeros(n, dtype).at[jnp.maximum(col_parent, 0)].add(jnp.where(col_parent >= 0, tot_col, 0))
         up_row = jnp.minimum(req_row, cap_row)
-        new_col = own + jnp.zeros(n, x.dtype).at[jnp.maximum(row_parent, 0)].add(jnp.where(row_parent >= 0, up_row, 0))
+        new_col = own + jnp.zeros(n, dtype).at[jnp.maximum(row_parent, 0)].add(jnp.where(row_parent >= 0, up_row, 0))
         return new_col, up_row, jnp.any(new_col != tot_col)
 
-    tot_col, up_row, _ = jax.lax.while_loop(lambda c: c[2], up, (own, jnp.zeros(n, x.dtype), jnp.bool_(True)))
+    tot_col, up_row, _ = jax.lax.while_loop(lambda c: c[2], up, (own, jnp.zeros(n, dtype), jnp.bool_(True)))
     col_prefix = _sibling_prefix(col_parent, tot_col)  # among the columns of one row
     row_prefix = _sibling_prefix(row_parent, up_row)  # among the rows of one column
 
@@ -143,9 +149,20 @@ def _tree_flow(x, spare, own, pred_row, pred_col, reached_col):
         new_row = jnp.where(root, up_row, jnp.where(row_parent >= 0, from_col, 0))
         return new_row, grant_col, jnp.any(new_row != grant_row)
 
-    init = (jnp.where(root, up_row, 0), jnp.zeros(n, x.dtype), jnp.bool_(True))
+    init = (jnp.where(root, up_row, 0), jnp.zeros(n, dtype), jnp.bool_(True))
     grant_row, grant_col, _ = jax.lax.while_loop(lambda c: c[2], down, init)
-    served = jnp.minimum(own, grant_col)
+    return grant_row, grant_col, jnp.minimum(own, grant_col)
+
+
+def _tree_flow(x, spare, own, pred_row, pred_col, reached_col):
+    """:func:`_tree_grants` on the dense plan ``x`` (N, N); returns the new (x, spare, served)."""
+    n = spare.shape[0]
+    idx = jnp.arange(n)
+    root = pred_row < 0
+    cap_row = jnp.where(root, spare, x[idx, jnp.maximum(pred_row, 0)])
+    col_parent = jnp.where(reached_col, pred_col, -1)
+    row_parent = jnp.where(root, -1, pred_row)
+    grant_row, grant_col, served = _tree_grants(spare, own, cap_row, row_parent, col_parent)
     x = x.at[jnp.maximum(col_parent, 0), idx].add(jnp.where(col_parent >= 0, grant_col, 0))  # forward arcs
     x = x.at[idx, jnp.maximum(row_parent, 0)].add(-jnp.where(row_parent >= 0, grant_row, 0))  # backward arcs
     return x, spare - jnp.where(root, grant_row, 0), served
@@ -168,7 +185,7 @@ def _direct_fill(x, spare, want, arcs, rounds):
     return x, spare, want
 
 
-def primal_dual(idle, desired, cost, mask, max_phases: int, direct_rounds: int = 2) -> PrimalDualResult:
+def primal_dual(idle, desired, cost, mask, max_phases: int, direct_rounds: int = 1) -> PrimalDualResult:
     """Exact min-cost rebalancing on sanitised inputs (see the module docstring); vmappable."""
     n = idle.shape[0]
     eye = jnp.eye(n, dtype=bool)
