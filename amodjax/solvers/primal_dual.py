@@ -38,7 +38,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from amodjax.solvers.common import INF, repair
+from amodjax.solvers.common import INF, min_and_first_argmin, repair
 from amodjax.solvers.registry import RebalancingSolver, register
 
 
@@ -51,15 +51,6 @@ class PrimalDualResult(NamedTuple):
     v: jax.Array
     phases: jax.Array
     exhausted: jax.Array
-
-
-def _min_and_first_argmin(a, axis):
-    """``(a.min(axis), a.argmin(axis))``: two plain reductions, ~2.5x faster than XLA CPU's argmin."""
-    best = a.min(axis)
-    index = jnp.arange(a.shape[axis], dtype=jnp.int32)
-    index = index[:, None] if axis == 0 else index[None, :]
-    first = jnp.where(a == jnp.expand_dims(best, axis), index, a.shape[axis]).min(axis)
-    return best, jnp.minimum(first, a.shape[axis] - 1)
 
 
 def _shortest_tree(rc, has_flow, spare, real):
@@ -80,12 +71,12 @@ def _shortest_tree(rc, has_flow, spare, real):
     def relax(carry):
         d_row, d_col, pred_row, pred_col, _ = carry
         cand = d_row[:, None] + rc  # (row, col)
-        best, arg = _min_and_first_argmin(cand, 0)
+        best, arg = min_and_first_argmin(cand, 0)
         better_c = best < d_col
         d_col = jnp.where(better_c, best, d_col)
         pred_col = jnp.where(better_c, arg, pred_col)
         cand = back + d_col[None, :]  # (row, col): reach row i from column j
-        best, arg = _min_and_first_argmin(cand, 1)
+        best, arg = min_and_first_argmin(cand, 1)
         better_r = best < d_row
         d_row = jnp.where(better_r, best, d_row)
         pred_row = jnp.where(better_r, arg, pred_row)

@@ -17,7 +17,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from amodjax.solvers.common import INF, repair
+from amodjax.solvers.common import INF, min_and_first_argmin, repair
 from amodjax.solvers.registry import RebalancingSolver, register
 
 
@@ -37,13 +37,13 @@ def _bellman_ford(cost, back, spare, rounds):
     cost_t = cost.T
     for k in range(rounds):
         cand = d_row[None, :] + cost_t  # (col j, row i)
-        best, arg = cand.min(1), cand.argmin(1)
+        best, arg = min_and_first_argmin(cand, 1)
         better = best < d_col
         d_col, p_col = jnp.where(better, best, d_col), jnp.where(better, arg, p_col)
         if k == rounds - 1:
             break
         cand = d_col[None, :] + back  # (row i, col j)
-        best, arg = cand.min(1), cand.argmin(1)
+        best, arg = min_and_first_argmin(cand, 1)
         better = best < d_row
         d_row, p_row = jnp.where(better, best, d_row), jnp.where(better, arg, p_row)
     return d_col, p_col, p_row
