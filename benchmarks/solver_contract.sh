@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The rebalancing benchmark contract at the sizes of issue 8, for the exact backends ssp and pd,
 # on heavy (50-100 vehicles per region) and realistic (2-10) instances; one JSON per run in
-# benchmarks/results/ and a markdown table on stdout.  ~15 min on 2 cores.
+# benchmarks/results/ and a markdown table on stdout.  ~8 min on 2 cores.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PYTHON:-python}
@@ -17,6 +17,9 @@ for kind in heavy realistic; do
         --check "$check" --repeats 1 --json "$out/rebalancing_${backend}_n$1_b$2_${kind}.json" > /dev/null
     done
   done
+  # N = 400 objectives against HiGHS on 20 instances (issue 8), pd only
+  "$PY" benchmarks/bench_rebalancing.py --n 400 --batch 20 --backend pd --instances "$kind" --check 20 --repeats 1 \
+    --json "$out/rebalancing_pd_n400_b20_${kind}.json" > /dev/null
 done
 "$PY" - <<'PYEOF'
 import json, pathlib

@@ -84,27 +84,6 @@ def _log(out):
         return [{k: v for k, v in row.items() if k != "wall_s"} for row in csv.DictReader(f)]
 
 
-def test_resume_after_an_interruption_reproduces_the_uninterrupted_run(tmp_path):
-    full = _train(tmp_path, "full")
-    part = _train(tmp_path, "part", "--max-updates", "2")
-    assert not (part / "summary.json").exists() and len(_log(part)) == 2
-    _train(tmp_path, "part", "--resume")
-    assert _log(part) == _log(full)
-    target = make_train(TINY, AMoDEnv())[1](jax.random.key(0), CITY)
-    a, _ = checkpoint.load(full / checkpoint.LAST, target)
-    b, _ = checkpoint.load(part / checkpoint.LAST, target)
-    for x, y in zip(jax.tree.leaves((a.params, a.opt_state, a.update)),
-                    jax.tree.leaves((b.params, b.opt_state, b.update)), strict=True):
-        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
-    summary = json.loads((full / "summary.json").read_text())
-    assert summary["episodes"] == 8 and {"policy", "ed"} <= summary["final_eval"].keys()
-    rows = _log(full)  # the log carries what a collapse shows first
-    for key in ("actor_grad_norm", "critic_grad_norm", "conc_min", "conc_max", "conc_sum", "entropy", "adv_std",
-                "adv_absmax", "log_prob_min", "sanitised_share"):
-        assert all(np.isfinite(float(r[key])) for r in rows), key
-    assert all(float(r["conc_min"]) >= 1.0 for r in rows) and all(float(r["sanitised_share"]) == 0 for r in rows)
-
-
 def test_resume_refuses_a_different_configuration(tmp_path):
     _train(tmp_path, "run", "--max-updates", "2")
     out = tmp_path / "run"
@@ -225,25 +204,37 @@ def test_several_seeds_train_together_like_separate_runs(tmp_path):
         checkpoint.resolve(both)
 
 
-def test_best_checkpoint_is_the_best_validation_and_survives_resume(tmp_path):
-    """checkpoint_best = the best validated policy, identical after an interruption; checkpoint:DIR loads it."""
+def test_resume_after_an_interruption_reproduces_the_uninterrupted_run(tmp_path):
+    """Logs, validations, the last and the best checkpoint of an interrupted and resumed run equal
+    the uninterrupted run's (the interruption falls inside a validation interval); checkpoint_best
+    is the best validated policy and checkpoint:DIR loads it."""
     extra = ["--episodes", "16", "--val-every", "2", "--val-episodes", "2"]
     full = _train(tmp_path, "full", *extra)
     part = _train(tmp_path, "part", *extra, "--max-updates", "3")
+    assert not (part / "summary.json").exists() and len(_log(part)) == 3
     _train(tmp_path, "part", *extra, "--resume")
+    assert _log(part) == _log(full)
     vals = _rows(full / "validation.csv")
     assert [int(r["update"]) for r in vals] == [2, 4, 6, 8] and vals == _rows(part / "validation.csv")
     summary = json.loads((full / "summary.json").read_text())
+    assert summary["episodes"] == 16 and {"policy", "last", "ed"} <= summary["final_eval"].keys()
     best = max(vals, key=lambda r: float(r["reward"]))
     assert summary["validation"]["best_update"] == int(best["update"])
     target = make_train(TINY, AMoDEnv())[1](jax.random.key(0), CITY)
+    for name in (checkpoint.LAST, checkpoint.BEST):
+        a, meta = checkpoint.load(full / name, target)
+        b, _ = checkpoint.load(part / name, target)
+        for x, y in zip(jax.tree.leaves((a.params, a.opt_state, a.update)),
+                        jax.tree.leaves((b.params, b.opt_state, b.update)), strict=True):
+            np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
     a, meta = checkpoint.load(full / checkpoint.BEST, target)
-    b, _ = checkpoint.load(part / checkpoint.BEST, target)
     assert int(a.update) == int(best["update"]) == meta["best"]["update"]
-    for x, y in zip(jax.tree.leaves(a.params), jax.tree.leaves(b.params), strict=True):
-        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
     assert checkpoint.resolve(full) == full / checkpoint.BEST
-    assert {"policy", "last", "ed"} <= summary["final_eval"].keys()
+    rows = _log(full)  # the log carries what a collapse shows first
+    for key in ("actor_grad_norm", "critic_grad_norm", "conc_min", "conc_max", "conc_sum", "entropy", "adv_std",
+                "adv_absmax", "log_prob_min", "sanitised_share"):
+        assert all(np.isfinite(float(r[key])) for r in rows), key
+    assert all(float(r["conc_min"]) >= 1.0 for r in rows) and all(float(r["sanitised_share"]) == 0 for r in rows)
 
 
 def test_validation_interval_must_fit_the_chunks(tmp_path):
