@@ -151,10 +151,18 @@ def _record_sample(tr: Transition):
 
 
 class A2C:
-    """Actor-critic networks of one kind plus the loss of a batch of episodes on a scenario."""
+    """Actor-critic networks of one kind plus the loss of a batch of episodes on a scenario.
 
-    def __init__(self, config: A2CConfig, env: AMoDEnv):
-        self.config, self.env = config, env
+    ``episode_sharding`` (a ``jax.sharding.Sharding`` of a batch axis, or None) spreads each
+    update's episodes over devices: parameters and optimiser state stay replicated and XLA sums
+    the gradients across devices, so the update is the single-device one up to float rounding.
+    """
+
+    def __init__(self, config: A2CConfig, env: AMoDEnv, episode_sharding=None):
+        if episode_sharding is not None and config.batch % episode_sharding.num_devices:
+            raise ValueError(f"the batch of {config.batch} episodes does not split evenly over "
+                             f"{episode_sharding.num_devices} devices (--batch must be a multiple of --devices)")
+        self.config, self.env, self.episode_sharding = config, env, episode_sharding
         self.actor_opt = _optimizer(config.actor_lr, config.max_grad_norm)
         self.critic_opt = _optimizer(config.critic_lr, config.max_grad_norm)
 
@@ -235,6 +243,8 @@ class A2C:
         cfg = self.config
         key = jax.random.fold_in(ts.run_key, ts.update)
         keys = jax.random.split(key, cfg.batch)
+        if self.episode_sharding is not None:  # the episodes (and everything vmapped over them) per device
+            keys = jax.lax.with_sharding_constraint(keys, self.episode_sharding)
         obs, actions, rewards, info = jax.vmap(lambda k: self.collect(ts.params["actor"], k, scenario))(keys)
 
         def total(params):
@@ -269,13 +279,14 @@ class A2C:
         return ts.replace(params=new_params, opt_state=new_opt, update=ts.update + 1), metrics
 
 
-def make_train(config: A2CConfig, env: AMoDEnv):
+def make_train(config: A2CConfig, env: AMoDEnv, episode_sharding=None):
     """``(agent, init(key, scenario) -> TrainState, train_chunk(state, scenario, n) -> (state, metrics))``.
 
     Both are jitted; ``train_chunk`` (``n`` static, ``config.updates_per_call`` by default) runs
     ``n`` updates under ``lax.scan`` and returns metrics with a leading axis of length ``n``.
+    ``episode_sharding`` spreads each update's episodes over devices (see :class:`A2C`).
     """
-    agent = A2C(config, env)
+    agent = A2C(config, env, episode_sharding)
 
     @partial(jax.jit, static_argnums=2)
     def train_chunk(ts: TrainState, scenario: Scenario, n: int = config.updates_per_call):

@@ -42,7 +42,7 @@ from amodjax.configs import differences
 from amodjax.core.env import AMoDEnv
 from amodjax.core.episode import ACTION_MODES, batch_rollout, episode_keys, episode_totals
 from amodjax.core.scenario import Scenario, ScenarioError
-from amodjax.eval.evaluation import evaluate_policy, summarize
+from amodjax.eval.evaluation import episode_sharding, evaluate_policy, summarize
 from amodjax.io import atomic_write_text
 from amodjax.policies.heuristics import equal_distribution
 
@@ -76,6 +76,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     t.add_argument("--seed", type=seed_arg, nargs="+", default=[0],
                    help="training seed(s); several seeds train together in one compiled, vmapped run")
     t.add_argument("--seeds", type=int, help="train seeds 0 .. K-1 together (instead of --seed)")
+    t.add_argument("--devices", type=int, default=None,
+                   help="spread each update's episodes over this many JAX devices (default: all that JAX sees "
+                        "if the batch splits evenly over them, else 1)")
     t.add_argument("--out", type=Path, default=Path("runs/a2c"), help="output directory")
     t.add_argument("--resume", action="store_true", help="continue from the last checkpoint(s) in OUT")
     t.add_argument("--overwrite", action="store_true", help="start afresh in an OUT that holds a run (deletes it)")
@@ -157,6 +160,22 @@ def _stack(trees):
     return jax.tree.map(lambda *xs: jnp.stack(xs), *trees)
 
 
+def training_sharding(devices: int | None, batch: int):
+    """The sharding of an update's ``batch`` episodes over ``devices`` devices (None: all), or None for one."""
+    available = jax.device_count()
+    if devices is not None and not 1 <= devices <= available:
+        raise ValueError(f"--devices must be in [1, {available}] (the devices JAX sees), got {devices}")
+    if devices is None:  # all devices, if the batch splits over them (the paper's batch of 1 does not)
+        devices = available if batch % available == 0 else 1
+        if devices < available:
+            print(f"note: training on 1 of {available} devices: a batch of {batch} does not split over "
+                  f"{available} (use --batch or --devices)")
+    if batch % devices:
+        raise ValueError(f"--batch {batch} does not split evenly over {devices} devices: use a multiple of "
+                         f"{devices} or --devices")
+    return episode_sharding(devices)
+
+
 def make_validator(agent, env: AMoDEnv, scenario: Scenario, episodes: int, seed: int):
     """``validate(actor_params (S, ...)) -> (S,)`` mean reward of the mean action on fixed demand seeds."""
     keys = episode_keys(seed, episodes)
@@ -196,6 +215,7 @@ def main(argv=None) -> int:
         config = a2c_config(args, scenario)
         seeds = training_seeds(args)
         val_every = validation_interval(args, config)
+        sharding = training_sharding(args.devices, config.batch)
         if args.out.exists() and not args.out.is_dir():
             raise ValueError(f"--out {args.out} is a file; it must be a directory (new or holding a run)")
         for name in ("val_episodes", "eval_episodes"):
@@ -222,7 +242,7 @@ def main(argv=None) -> int:
         for f in existing:
             f.unlink()
 
-    agent, init, train_chunk = make_train(config, env)
+    agent, init, train_chunk = make_train(config, env, sharding)
     init_seeds = jax.jit(jax.vmap(init, in_axes=(0, None)))
     chunk_seeds = jax.jit(jax.vmap(train_chunk, in_axes=(0, None, None)), static_argnums=2)
     validate = make_validator(agent, env, scenario, args.val_episodes, args.val_seed)
@@ -330,6 +350,7 @@ def main(argv=None) -> int:
         summary = {
             "seed": s, "episodes": config.episodes, "updates": config.updates, "wall_s": train_wall,
             "seeds_trained_together": len(seeds), "first_call_s": first_call_s,
+            "devices": 1 if sharding is None else sharding.num_devices,
             "episodes_per_s": len(seeds) * config.episodes / max(train_wall, 1e-9),
             "config": {**base_meta, "seed": s},
             "validation": {"every": val_every, "episodes": args.val_episodes, "seed": args.val_seed, "ed": ed_val,
