@@ -36,7 +36,10 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 from flax import struct
+from jax.sharding import NamedSharding
+from jax.sharding import PartitionSpec as P
 
+from amodjax import distributed
 from amodjax.agents.distributions import MaskedDirichlet
 from amodjax.agents.networks import KINDS, NetworkKind, init_params, make_actor_critic
 from amodjax.core.env import AMoDEnv, EnvConfig
@@ -154,8 +157,10 @@ class A2C:
     """Actor-critic networks of one kind plus the loss of a batch of episodes on a scenario.
 
     ``episode_sharding`` (a ``jax.sharding.Sharding`` of a batch axis, or None) spreads each
-    update's episodes over devices: parameters and optimiser state stay replicated and XLA sums
-    the gradients across devices, so the update is the single-device one up to float rounding.
+    update's episodes over devices, of one process or of many (``jax.distributed``): parameters
+    and optimiser state stay replicated, each device rolls out its share of the episodes and the
+    gradients are summed across devices, so the update is the single-device one up to float
+    rounding.
     """
 
     def __init__(self, config: A2CConfig, env: AMoDEnv, episode_sharding=None):
@@ -163,8 +168,13 @@ class A2C:
             raise ValueError(f"the batch of {config.batch} episodes does not split evenly over "
                              f"{episode_sharding.num_devices} devices (--batch must be a multiple of --devices)")
         self.config, self.env, self.episode_sharding = config, env, episode_sharding
+        self.replicated = None if episode_sharding is None else NamedSharding(episode_sharding.mesh, P())
         self.actor_opt = _optimizer(config.actor_lr, config.max_grad_norm)
         self.critic_opt = _optimizer(config.critic_lr, config.max_grad_norm)
+
+    def place(self, tree):
+        """``tree`` replicated over the devices of ``episode_sharding``, where training keeps its state."""
+        return tree if self.replicated is None else distributed.put(tree, self.replicated)
 
     # -- networks --------------------------------------------------------------------------
     def networks(self, scenario: Scenario):
@@ -239,42 +249,69 @@ class A2C:
         }
         return actor_loss, critic_loss, diagnostics
 
+    def episode_gradients(self, params, keys: jax.Array, scenario: Scenario):
+        """Gradient of the batch's mean loss and per-episode statistics, for episodes ``keys`` (B,).
+
+        With an ``episode_sharding`` each device rolls out and differentiates its own episodes
+        (``shard_map``) and the gradients are summed across devices (``psum``): the
+        single-device program per device, one all-reduce per update.
+        """
+        batch = keys.shape[0]
+
+        def local(params, keys, scenario):
+            obs, actions, rewards, info = jax.vmap(lambda k: self.collect(params["actor"], k, scenario))(keys)
+
+            def total(params):
+                a, c, d = jax.vmap(lambda o, act, r: self.losses_and_diagnostics(params, o, act, r, scenario))(
+                    obs, actions, rewards)
+                return (a.sum() + c.sum()) / batch, (a, c, d)
+
+            # actor and critic parameters are disjoint, so one gradient of the sum gives both
+            grads, (a, c, d) = jax.grad(total, has_aux=True)(params)
+            stats = {"actor_loss": a, "critic_loss": c, **d, "reward": rewards.sum(1),
+                     "served_demand": info["served_demand"].sum(1),
+                     "rebalancing_cost": info["rebalancing_cost"].sum(1),
+                     "sanitised_share": info["action_sanitised"].mean(1)}
+            return grads, stats
+
+        if self.episode_sharding is None:
+            return local(params, keys, scenario)
+        axis = self.episode_sharding.spec[0]
+
+        def per_device(params, keys, scenario):
+            grads, stats = local(params, keys, scenario)
+            return jax.lax.psum(grads, axis), stats
+
+        # check_vma off: the solvers' while loops start from constants that the checker would
+        # want marked as varying per device; the psum makes the gradients replicated, as out_specs says
+        return jax.shard_map(per_device, mesh=self.episode_sharding.mesh, in_specs=(P(), P(axis), P()),
+                             out_specs=(P(), P(axis)), check_vma=False)(params, keys, scenario)
+
     def update(self, ts: TrainState, scenario: Scenario) -> tuple[TrainState, dict]:
         cfg = self.config
         key = jax.random.fold_in(ts.run_key, ts.update)
-        keys = jax.random.split(key, cfg.batch)
-        if self.episode_sharding is not None:  # the episodes (and everything vmapped over them) per device
-            keys = jax.lax.with_sharding_constraint(keys, self.episode_sharding)
-        obs, actions, rewards, info = jax.vmap(lambda k: self.collect(ts.params["actor"], k, scenario))(keys)
-
-        def total(params):
-            a, c, d = jax.vmap(lambda o, act, r: self.losses_and_diagnostics(params, o, act, r, scenario))(
-                obs, actions, rewards)
-            return a.mean() + c.mean(), (a.mean(), c.mean(), d)
-
-        # actor and critic parameters are disjoint, so one gradient of the sum gives both
-        grads, (actor_loss, critic_loss, diag) = jax.grad(total, has_aux=True)(ts.params)
+        grads, stats = self.episode_gradients(ts.params, jax.random.split(key, cfg.batch), scenario)
         new_params, new_opt = {}, {}
         for part, opt in (("actor", self.actor_opt), ("critic", self.critic_opt)):
             upd, new_opt[part] = opt.update(grads[part], ts.opt_state[part], ts.params[part])
             new_params[part] = optax.apply_updates(ts.params[part], upd)
         metrics = {
-            "reward": rewards.sum(1).mean(),
-            "served_demand": info["served_demand"].sum(1).mean(),
-            "rebalancing_cost": info["rebalancing_cost"].sum(1).mean(),
-            "actor_loss": actor_loss,
-            "critic_loss": critic_loss,
+            "reward": stats["reward"].mean(),
+            "served_demand": stats["served_demand"].mean(),
+            "rebalancing_cost": stats["rebalancing_cost"].mean(),
+            "actor_loss": stats["actor_loss"].mean(),
+            "critic_loss": stats["critic_loss"].mean(),
             # what a collapse shows first (gradient norms before any clipping; over the batch's episodes)
             "actor_grad_norm": optax.tree.norm(grads["actor"]),
             "critic_grad_norm": optax.tree.norm(grads["critic"]),
-            "conc_min": diag["conc_min"].min(),
-            "conc_max": diag["conc_max"].max(),
-            "conc_sum": diag["conc_sum"].mean(),
-            "entropy": diag["entropy"].mean(),
-            "adv_std": diag["adv_std"].mean(),
-            "adv_absmax": diag["adv_absmax"].max(),
-            "log_prob_min": diag["log_prob_min"].min(),
-            "sanitised_share": info["action_sanitised"].mean(),
+            "conc_min": stats["conc_min"].min(),
+            "conc_max": stats["conc_max"].max(),
+            "conc_sum": stats["conc_sum"].mean(),
+            "entropy": stats["entropy"].mean(),
+            "adv_std": stats["adv_std"].mean(),
+            "adv_absmax": stats["adv_absmax"].max(),
+            "log_prob_min": stats["log_prob_min"].min(),
+            "sanitised_share": stats["sanitised_share"].mean(),
         }
         return ts.replace(params=new_params, opt_state=new_opt, update=ts.update + 1), metrics
 
@@ -292,7 +329,15 @@ def make_train(config: A2CConfig, env: AMoDEnv, episode_sharding=None):
     def train_chunk(ts: TrainState, scenario: Scenario, n: int = config.updates_per_call):
         return jax.lax.scan(lambda s, _: agent.update(s, scenario), ts, None, length=n)
 
-    return agent, jax.jit(agent.init), train_chunk
+    if episode_sharding is None:
+        return agent, jax.jit(agent.init), train_chunk
+
+    def replicated_chunk(ts: TrainState, scenario: Scenario, n: int = config.updates_per_call):
+        # inputs placed as the outputs come back, so a loaded checkpoint and the previous chunk's
+        # state share one compilation
+        return train_chunk(agent.place(ts), agent.place(scenario), n)
+
+    return agent, jax.jit(agent.init, out_shardings=agent.replicated), replicated_chunk
 
 
 def check_compatible(meta: dict, env: AMoDEnv, scenario: Scenario, what: str = "checkpoint") -> A2CConfig:

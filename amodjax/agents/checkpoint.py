@@ -24,13 +24,14 @@ def _is_key(x) -> bool:
     return isinstance(x, jax.Array) and jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key)
 
 
-def _keys_to_data(tree):
+def keys_to_data(tree):
+    """``tree`` with its PRNG key arrays as their raw key data (what NumPy and msgpack can hold)."""
     return jax.tree.map(lambda x: jax.random.key_data(x) if _is_key(x) else x, tree)
 
 
 def save(path: Path, train_state, meta: dict) -> None:
     """Write ``train_state`` (a pytree) and ``meta`` (JSON-able) atomically to ``path``."""
-    state = serialization.to_state_dict(_keys_to_data(train_state))
+    state = serialization.to_state_dict(keys_to_data(train_state))
     blob = serialization.msgpack_serialize({"state": state, "meta": json.dumps(meta)})
     atomic_write_bytes(path, blob)
 
@@ -46,11 +47,11 @@ def load(path: Path, target) -> tuple[object, dict]:
     """
     state, meta = _read(path)
     try:
-        restored = serialization.from_state_dict(_keys_to_data(target), state)
+        restored = serialization.from_state_dict(keys_to_data(target), state)
         restored = jax.tree.map(lambda t, r: jax.random.wrap_key_data(r) if _is_key(t) else jax.numpy.asarray(r),
                                 target, restored)  # PRNG keys back where the target has them
-        shapes = [(a.shape, b.shape) for a, b in zip(jax.tree.leaves(_keys_to_data(target)),
-                                                      jax.tree.leaves(_keys_to_data(restored)), strict=True)]
+        shapes = [(a.shape, b.shape) for a, b in zip(jax.tree.leaves(keys_to_data(target)),
+                                                      jax.tree.leaves(keys_to_data(restored)), strict=True)]
     except (KeyError, TypeError, ValueError) as e:
         raise ValueError(f"{path}: its parameters do not fit this network ({type(e).__name__}: {e})") from None
     bad = [(a, b) for a, b in shapes if a != b]

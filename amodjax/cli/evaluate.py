@@ -19,6 +19,7 @@ import sys
 import time
 from pathlib import Path
 
+from amodjax import distributed
 from amodjax.cli.options import (
     add_scenario_args,
     env_config_from_args,
@@ -72,6 +73,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--out", type=Path, help="write the results as JSON here")
     p.add_argument("--table", type=Path, help="write the markdown table here")
     p.add_argument("--csv", type=Path, help="write one CSV row per (scenario, policy) here")
+    distributed.add_args(p)
     return p.parse_args(argv)
 
 
@@ -102,15 +104,21 @@ def sweep_env_config(args: argparse.Namespace) -> EnvConfig:
 def main(argv=None) -> int:
     args = parse_args(argv)
     try:  # the environment, every scenario and output path are checked before the first episode
+        distributed.initialize(args)
         env = AMoDEnv(sweep_env_config(args))
         scenarios = {name: scenario_from_args(args, name) for name in args.scenario}
         for path, what in ((args.out, "--out"), (args.table, "--table"), (args.csv, "--csv")):
-            if path is not None:
+            if path is not None and distributed.is_main():
                 check_writable(path, what)
+        error = None
     except (ScenarioError, ValueError, FileNotFoundError) as e:
-        print(f"error: {e}", file=sys.stderr)
+        error = e
+    if not distributed.all_agree(error is None):  # in a multi-process run, all processes start or none
+        print(f"error: {error}" if error else "error: another process refused the run (see its output)",
+              file=sys.stderr)
         return 2
-    if env.config != env_config_from_args(args):
+    main_process = distributed.is_main()  # the others compute their share and print or write nothing
+    if env.config != env_config_from_args(args) and main_process:
         print(f"environment of the checkpoint(s): {'; '.join(EnvConfig().differences(env.config))} "
               "(default vs used)", flush=True)
     results, t0 = [], time.perf_counter()
@@ -130,9 +138,12 @@ def main(argv=None) -> int:
                 "wall_s": run["wall_s"], "compile_s": run["compile_s"], "episodes_per_s": run["episodes_per_s"],
                 "per_episode": {k: v.tolist() for k, v in run["per_episode"].items()},
             }
-            print(format_run(result), flush=True)
+            if main_process:
+                print(format_run(result), flush=True)
             results.append(result)
     sweep_s = time.perf_counter() - t0
+    if not main_process:
+        return 0
     table = format_table(results)
     if len(results) > 1:
         print(f"\n{table}\n\nsweep wall-clock {sweep_s:.1f} s (compilation included)")

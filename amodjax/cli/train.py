@@ -26,7 +26,7 @@ import csv
 import json
 import sys
 import time
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import jax
@@ -34,8 +34,9 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm import tqdm
 
+from amodjax import distributed
 from amodjax.agents import checkpoint
-from amodjax.agents.a2c import A2CConfig, grid_shape, make_train
+from amodjax.agents.a2c import A2C, A2CConfig, grid_shape, make_train
 from amodjax.agents.networks import KINDS
 from amodjax.cli.options import add_scenario_args, env_config_from_args, scenario_from_args, seed_arg
 from amodjax.configs import differences
@@ -96,6 +97,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     e.add_argument("--eval-seed", type=seed_arg, default=1_000_000, help="demand seeds not used in training")
     e.add_argument("--action", choices=ACTION_MODES, default="mean",
                    help="evaluate the Dirichlet mean (default) or sampled actions (the reference)")
+    distributed.add_args(p)
     return p.parse_args(argv)
 
 
@@ -208,22 +210,39 @@ def _spread(values: list[float]) -> dict:
             "min": float(v.min()), "max": float(v.max())}
 
 
-def main(argv=None) -> int:
-    args = parse_args(argv)
-    try:
-        scenario = scenario_from_args(args)
-        config = a2c_config(args, scenario)
-        seeds = training_seeds(args)
-        val_every = validation_interval(args, config)
-        sharding = training_sharding(args.devices, config.batch)
-        if args.out.exists() and not args.out.is_dir():
-            raise ValueError(f"--out {args.out} is a file; it must be a directory (new or holding a run)")
-        for name in ("val_episodes", "eval_episodes"):
-            if getattr(args, name) < 1:
-                raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
-    except (ScenarioError, ValueError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+@dataclass
+class Run:
+    """Everything a training run starts from, checked before any episode (identical on every process)."""
+
+    scenario: Scenario
+    config: A2CConfig
+    env: AMoDEnv
+    seeds: list[int]
+    dirs: list[Path]
+    val_every: int
+    sharding: object
+    base_meta: dict
+    stale: list[Path]  # files of an earlier run that --overwrite deletes
+    state: object  # TrainState of all seeds (leading axis S), on this process's default device
+    logs: list[list[dict]]
+    vals: list[list[dict]]
+    best: list[dict]
+    best_actor: list  # actor parameters (host) of each seed's best validated policy, None before any
+    prior_wall: float
+
+
+def prepare(args: argparse.Namespace) -> Run:
+    """Check every option, the output directory and (``--resume``) the run to continue; raise ``ValueError``."""
+    scenario = scenario_from_args(args)
+    config = a2c_config(args, scenario)
+    seeds = training_seeds(args)
+    val_every = validation_interval(args, config)
+    sharding = training_sharding(args.devices, config.batch)
+    if args.out.exists() and not args.out.is_dir():
+        raise ValueError(f"--out {args.out} is a file; it must be a directory (new or holding a run)")
+    for name in ("val_episodes", "eval_episodes"):
+        if getattr(args, name) < 1:
+            raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
     env = AMoDEnv(env_config_from_args(args))
     out: Path = args.out
     dirs = [out] if len(seeds) == 1 else [out / f"seed_{s}" for s in seeds]
@@ -232,60 +251,89 @@ def main(argv=None) -> int:
                  "validation": {"every": val_every, "episodes": args.val_episodes, "seed": args.val_seed}}
     existing = [d / f for d in dict.fromkeys([out, *dirs]) for f in RUN_FILES if (d / f).exists()]
     if args.resume and args.overwrite:
-        print("error: --resume and --overwrite exclude each other", file=sys.stderr)
-        return 2
-    if existing and not args.resume:
-        if not args.overwrite:
-            print(f"error: {out} already holds a run ({existing[0].name}, ...): --resume to continue it, "
-                  "--overwrite to start afresh, or another --out", file=sys.stderr)
-            return 2
-        for f in existing:
-            f.unlink()
+        raise ValueError("--resume and --overwrite exclude each other")
+    if existing and not args.resume and not args.overwrite:
+        raise ValueError(f"{out} already holds a run ({existing[0].name}, ...): --resume to continue it, "
+                         "--overwrite to start afresh, or another --out")
+    agent = A2C(config, env)
+    # initialised on this process alone (placed on the devices of the run once every process agrees)
+    state = jax.jit(jax.vmap(agent.init, in_axes=(0, None)))(jnp.stack([jax.random.key(s) for s in seeds]),
+                                                             scenario)
+    run = Run(scenario, config, env, seeds, dirs, val_every, sharding, base_meta,
+              [] if args.resume else existing, state, [[] for _ in seeds], [[] for _ in seeds],
+              [{"reward": -np.inf, "update": 0} for _ in seeds], [None for _ in seeds], 0.0)
+    return resume(run) if args.resume else run
 
-    agent, init, train_chunk = make_train(config, env, sharding)
-    init_seeds = jax.jit(jax.vmap(init, in_axes=(0, None)))
+
+def resume(run: Run) -> Run:
+    """``run`` continued from the last checkpoint of each seed, after checking it is the same run."""
+    try:
+        saved = [checkpoint.load_meta(checkpoint.resolve(d, checkpoint.LAST)) for d in run.dirs]
+    except (FileNotFoundError, ValueError) as e:
+        raise ValueError(f"cannot resume: {e}") from None
+    for s, d, meta in zip(run.seeds, run.dirs, saved, strict=True):
+        keep = {k: meta.get(k) for k in (*run.base_meta, "seed")}
+        diff = differences(keep, {**run.base_meta, "seed": s})
+        if diff:
+            raise ValueError(f"--resume with a different configuration than {d / checkpoint.LAST} "
+                             f"(checkpoint vs now): {'; '.join(diff)}")
+    try:
+        states = [checkpoint.load(d / checkpoint.LAST, _seed_slice(run.state, i))[0] for i, d in enumerate(run.dirs)]
+        best_actor = [_host(checkpoint.load(d / checkpoint.BEST, _seed_slice(run.state, i))[0].params["actor"])
+                      if m["best"]["update"] > 0 else None
+                      for i, (d, m) in enumerate(zip(run.dirs, saved, strict=True))]
+    except (FileNotFoundError, ValueError) as e:
+        raise ValueError(f"cannot resume: {e}") from None
+    if len({int(st.update) for st in states}) != 1:
+        raise ValueError("cannot resume: the seeds' checkpoints are at different updates")
+    done = int(states[0].update)
+    return replace(run, state=_stack(states), prior_wall=saved[0].get("wall_s", 0.0), best=[m["best"] for m in saved],
+                   best_actor=best_actor, logs=[_read_csv(d / "log.csv", done) for d in run.dirs],
+                   vals=[_read_csv(d / "validation.csv", done) for d in run.dirs])
+
+
+def _host(tree):
+    """``tree`` as NumPy arrays (PRNG keys as key data), whole, on every process."""
+    return distributed.fetch(checkpoint.keys_to_data(tree))
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    try:
+        distributed.initialize(args)
+        run, error = prepare(args), None
+    except (ScenarioError, ValueError) as e:
+        run, error = None, e
+    if not distributed.all_agree(error is None):  # in a multi-process run, every process starts or none
+        print(f"error: {error}" if error else "error: another process of the run refused it (see its output)",
+              file=sys.stderr)
+        return 2
+    return train(args, run)
+
+
+def train(args: argparse.Namespace, run: Run) -> int:
+    """Train ``run`` to the end (or ``--max-updates``), validate, evaluate; process 0 writes every file."""
+    scenario, config, env, seeds, dirs, val_every = (run.scenario, run.config, run.env, run.seeds, run.dirs,
+                                                     run.val_every)
+    writer = distributed.is_main()
+    if writer:
+        for f in run.stale:
+            f.unlink()
+        for d in dirs:
+            d.mkdir(parents=True, exist_ok=True)
+    if args.resume and writer:
+        print(f"resuming from update {int(run.state.update[0])} of {config.updates}")
+    agent, _, train_chunk = make_train(config, env, run.sharding)
     chunk_seeds = jax.jit(jax.vmap(train_chunk, in_axes=(0, None, None)), static_argnums=2)
     validate = make_validator(agent, env, scenario, args.val_episodes, args.val_seed)
-    state = init_seeds(jnp.stack([jax.random.key(s) for s in seeds]), scenario)
-    logs, vals = [[] for _ in seeds], [[] for _ in seeds]
-    best = [{"reward": -np.inf, "update": 0} for _ in seeds]
-    prior_wall = 0.0
-    if args.resume:
-        try:
-            saved = [checkpoint.load_meta(checkpoint.resolve(d, checkpoint.LAST)) for d in dirs]
-        except (FileNotFoundError, ValueError) as e:
-            print(f"error: cannot resume: {e}", file=sys.stderr)
-            return 2
-        for s, d, meta in zip(seeds, dirs, saved, strict=True):
-            keep = {k: meta.get(k) for k in (*base_meta, "seed")}
-            diff = differences(keep, {**base_meta, "seed": s})
-            if diff:
-                print(f"error: --resume with a different configuration than {d / checkpoint.LAST} "
-                      f"(checkpoint vs now): {'; '.join(diff)}", file=sys.stderr)
-                return 2
-        try:
-            states = [checkpoint.load(d / checkpoint.LAST, _seed_slice(state, i))[0] for i, d in enumerate(dirs)]
-        except ValueError as e:
-            print(f"error: cannot resume: {e}", file=sys.stderr)
-            return 2
-        if len({int(st.update) for st in states}) != 1:
-            print("error: cannot resume: the seeds' checkpoints are at different updates", file=sys.stderr)
-            return 2
-        state = _stack(states)
-        done = int(states[0].update)
-        prior_wall = saved[0].get("wall_s", 0.0)
-        best = [m["best"] for m in saved]
-        logs = [_read_csv(d / "log.csv", done) for d in dirs]
-        vals = [_read_csv(d / "validation.csv", done) for d in dirs]
-        print(f"resuming from update {done} of {config.updates}")
-
-    for d in dirs:
-        d.mkdir(parents=True, exist_ok=True)
+    state = agent.place(run.state)
+    logs, vals, best, best_actor, prior_wall = run.logs, run.vals, run.best, run.best_actor, run.prior_wall
     ed_val = float(episode_totals(jax.jit(lambda k: batch_rollout(env, equal_distribution, k, scenario))(
         episode_keys(args.val_seed, args.val_episodes)))["reward"].mean())
-    done = int(state.update[0])
+    done = int(run.state.update[0])
     stop_at = config.updates if args.max_updates is None else min(config.updates, done + args.max_updates)
-    bar = tqdm(total=config.updates, initial=done, unit="upd", disable=not args.progress, dynamic_ncols=True)
+    bar = tqdm(total=config.updates, initial=done, unit="upd", disable=not (args.progress and writer),
+               dynamic_ncols=True)
     t_start = time.perf_counter()
     first_call_s = None
     try:
@@ -293,7 +341,8 @@ def main(argv=None) -> int:
             n = min(config.updates_per_call, stop_at - done, val_every - done % val_every)
             t0 = time.perf_counter()
             state, metrics = chunk_seeds(state, scenario, n)
-            metrics = jax.tree.map(np.asarray, jax.block_until_ready(metrics))  # (S, n) each
+            metrics = distributed.fetch(jax.block_until_ready(metrics))  # (S, n) each
+            host = _host(state)
             if first_call_s is None:  # includes the compilation
                 first_call_s = time.perf_counter() - t0
             wall = prior_wall + time.perf_counter() - t_start
@@ -304,7 +353,7 @@ def main(argv=None) -> int:
                                     **{k: f"{float(metrics[k][i, j]):.6g}" for k in LOG_FIELDS[3:]}})
             done += n
             if done % val_every == 0 or done == config.updates:
-                rewards = np.asarray(validate(state.params["actor"]))
+                rewards = distributed.fetch(validate(state.params["actor"]))
                 for i, d in enumerate(dirs):
                     r = float(rewards[i])
                     vals[i].append({"update": done, "episodes": done * config.batch, "reward": f"{r:.6g}",
@@ -312,37 +361,47 @@ def main(argv=None) -> int:
                                     "gain_vs_ed_pct": f"{100 * (r - ed_val) / abs(ed_val):.4g}"})
                     if r > best[i]["reward"]:
                         best[i] = {"reward": r, "update": done}
-                        checkpoint.save(d / checkpoint.BEST, _seed_slice(state, i),
-                                        {**base_meta, "seed": seeds[i], "wall_s": wall, "best": best[i]})
+                        best_actor[i] = _seed_slice(host.params["actor"], i)
+                        if writer:
+                            checkpoint.save(d / checkpoint.BEST, _seed_slice(host, i),
+                                            {**run.base_meta, "seed": seeds[i], "wall_s": wall, "best": best[i]})
             # the log first, then the checkpoint: a resumed run truncates the log to its checkpoint
-            for i, d in enumerate(dirs):
+            for i, d in enumerate(dirs if writer else []):
                 _write_csv(d / "log.csv", LOG_FIELDS, logs[i])
                 _write_csv(d / "validation.csv", VAL_FIELDS, vals[i])
-                checkpoint.save(d / checkpoint.LAST, _seed_slice(state, i),
-                                {**base_meta, "seed": seeds[i], "wall_s": wall, "best": best[i]})
+                checkpoint.save(d / checkpoint.LAST, _seed_slice(host, i),
+                                {**run.base_meta, "seed": seeds[i], "wall_s": wall, "best": best[i]})
             bar.update(n)
             bar.set_postfix(reward=f"{float(metrics['reward'].mean()):.0f}",
                             served=f"{float(metrics['served_demand'].mean()):.0f}",
                             reb_cost=f"{float(metrics['rebalancing_cost'].mean()):.0f}")
     except KeyboardInterrupt:
         bar.close()
-        print(f"\ninterrupted after update {done}; resume with --resume (checkpoints in {out})")
+        print(f"\ninterrupted after update {done}; resume with --resume (checkpoints in {args.out})")
         return 130
     bar.close()
     train_wall = prior_wall + time.perf_counter() - t_start
     if done < config.updates:
-        print(f"stopped after update {done} of {config.updates}; continue with --resume")
+        if writer:
+            print(f"stopped after update {done} of {config.updates}; continue with --resume")
         return 0
+    if not writer:  # the held-out evaluation runs on process 0's devices alone
+        return 0
+    return report(args, run, agent, _host(state).params["actor"], best_actor, train_wall, first_call_s, ed_val)
 
-    best_states = _stack([checkpoint.load(d / checkpoint.BEST, _seed_slice(state, i))[0]
-                          for i, d in enumerate(dirs)])
+
+def report(args, run: Run, agent, last_actor, best_actor, train_wall: float, first_call_s, ed_val: float) -> int:
+    """Evaluate each seed's best and last policy against ED on held-out demand; write the summaries."""
+    scenario, config, env, seeds, dirs, vals, best = (run.scenario, run.config, run.env, run.seeds, run.dirs,
+                                                       run.vals, run.best)
     # best and last of every seed in one compiled call: (2S, ...) parameters
-    both = jax.tree.map(lambda b, la: jnp.concatenate([b, la]), best_states.params["actor"], state.params["actor"])
+    both = jax.tree.map(lambda *xs: jnp.concatenate([jnp.stack(xs[:-1]), xs[-1]]), *best_actor, last_actor)
     per_policy = evaluate_seeds(agent, env, scenario, both, args.eval_episodes, args.eval_seed, args.action)
     evals = {"best": per_policy[:len(seeds)], "last": per_policy[len(seeds):]}
     ed = evaluate_policy(env, equal_distribution, scenario, args.eval_episodes, min(args.eval_episodes, 50),
                          args.eval_seed)
     s_ed = summarize(ed["per_episode"])
+    out = args.out
     summaries = []
     for i, (s, d) in enumerate(zip(seeds, dirs, strict=True)):
         s_best, s_last = summarize(evals["best"][i]), summarize(evals["last"][i])
@@ -350,10 +409,10 @@ def main(argv=None) -> int:
         summary = {
             "seed": s, "episodes": config.episodes, "updates": config.updates, "wall_s": train_wall,
             "seeds_trained_together": len(seeds), "first_call_s": first_call_s,
-            "devices": 1 if sharding is None else sharding.num_devices,
+            "devices": 1 if run.sharding is None else run.sharding.num_devices, "processes": jax.process_count(),
             "episodes_per_s": len(seeds) * config.episodes / max(train_wall, 1e-9),
-            "config": {**base_meta, "seed": s},
-            "validation": {"every": val_every, "episodes": args.val_episodes, "seed": args.val_seed, "ed": ed_val,
+            "config": {**run.base_meta, "seed": s},
+            "validation": {"every": run.val_every, "episodes": args.val_episodes, "seed": args.val_seed, "ed": ed_val,
                            "best_update": best[i]["update"], "best_reward": best[i]["reward"],
                            "last_reward": history[-1][1],
                            "last_within_pct_of_best":

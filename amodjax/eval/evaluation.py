@@ -12,6 +12,7 @@ from jax.sharding import AxisType, NamedSharding, PartitionSpec
 from amodjax.core.env import AMoDEnv
 from amodjax.core.episode import Policy, batch_rollout, episode_keys, episode_totals
 from amodjax.core.scenario import Scenario
+from amodjax.distributed import fetch, put
 
 KPIS = ("reward", "served_demand", "requests", "revenue", "trip_cost", "rebalancing_cost",
         "rebalancing_vehicles", "matching_reward")
@@ -36,8 +37,9 @@ def evaluate_policy(
 
     The last batch is padded to full size so one compiled function serves every batch.
     ``compile_s`` is the first call's extra time; ``wall_s`` excludes it.  With ``devices``
-    > 1 (``None``: all that JAX sees) each batch is split over the devices (``jax.sharding``;
-    the batch is rounded up to a multiple of the device count); results are identical.
+    > 1 (``None``: all that JAX sees, over every process of a multi-process run) each batch is
+    split over the devices (``jax.sharding``; the batch is rounded up to a multiple of the device
+    count); results are identical.
     """
     if episodes < 1 or batch < 1:
         raise ValueError(f"episodes and batch must be >= 1, got {episodes} and {batch}")
@@ -50,7 +52,7 @@ def evaluate_policy(
     n_batches = -(-episodes // batch)
     keys = jnp.concatenate([keys, jnp.repeat(keys[-1:], n_batches * batch - episodes, axis=0)])
     if sharding is not None:
-        keys = jax.device_put(keys, sharding)
+        keys = put(keys, sharding)
     run = jax.jit(lambda k: episode_totals(batch_rollout(env, policy, k, scenario)))
 
     t0 = time.perf_counter()
@@ -59,7 +61,8 @@ def evaluate_policy(
     t0 = time.perf_counter()
     parts = [jax.block_until_ready(compiled(keys[b * batch : (b + 1) * batch])) for b in range(n_batches)]
     wall_s = time.perf_counter() - t0
-    per_episode = {k: np.concatenate([np.asarray(p[k]) for p in parts])[:episodes] for k in KPIS}
+    parts = fetch(parts)  # with several processes, every process gets every episode's totals
+    per_episode = {k: np.concatenate([p[k] for p in parts])[:episodes] for k in KPIS}
     return {
         "per_episode": per_episode,
         "compile_s": compile_s,

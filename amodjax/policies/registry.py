@@ -24,6 +24,7 @@ import numpy as np
 from amodjax.core.env import AMoDEnv
 from amodjax.core.episode import ActionMode, Policy, episode_keys
 from amodjax.core.scenario import Scenario
+from amodjax.distributed import stack_processes
 from amodjax.eval.evaluation import KPIS, evaluate_policy
 
 
@@ -101,11 +102,15 @@ def evaluate(name: str, context: PolicyContext, episodes: int, batch: int, seed:
         fn = POLICIES[base](context, arg)
         return evaluate_policy(context.env, fn, context.scenario, episodes, batch, seed, devices)
     if base in HOST_RUNNERS:
-        keys = episode_keys(seed, episodes)
+        # episode e runs on process e % P (P processes in the run), its totals are gathered on all
+        procs, share = jax.process_count(), -(-episodes // jax.process_count())
+        mine = np.arange(jax.process_index(), episodes, procs)
         t0 = time.perf_counter()
-        infos = HOST_RUNNERS[base](context, arg, keys)
+        infos = HOST_RUNNERS[base](context, arg, episode_keys(seed, episodes)[mine]) if len(mine) else None
         wall = time.perf_counter() - t0
-        per_episode = {k: np.asarray(infos[k]).sum(-1) for k in KPIS}
+        local = {k: np.pad(np.asarray(infos[k]).sum(-1) if len(mine) else np.zeros(0, np.float32),
+                           (0, share - len(mine))) for k in KPIS}
+        per_episode = {k: v.T.reshape(-1)[:episodes] for k, v in stack_processes(local).items()}  # (P, share)
         return {"per_episode": per_episode, "compile_s": 0.0, "wall_s": wall, "episodes_per_s": episodes / wall,
                 "batch": 1}  # one episode at a time on the host
     raise KeyError(f"unknown policy '{name}' (known: {', '.join(names())}, checkpoint:PATH)")

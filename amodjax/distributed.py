@@ -1,0 +1,110 @@
+"""One run over many processes (hosts): joining JAX's distributed runtime, and the few collectives the CLIs need.
+
+A multi-process run is started by launching the same command once per process with a
+coordinator address, the number of processes and each one's id: as flags, as the environment
+variables ``JAX_COORDINATOR_ADDRESS``, ``JAX_NUM_PROCESSES`` and ``JAX_PROCESS_ID``, or from
+SLURM's variables under ``srun`` (JAX's own cluster detection).  After :func:`initialize`,
+``jax.devices()`` lists every process's devices, so the meshes built by
+:func:`amodjax.eval.evaluation.episode_sharding` span all hosts; each process runs the episodes
+that fall on its own devices.  Process 0 alone writes files and prints results.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+
+import jax
+import numpy as np
+from jax.experimental import multihost_utils
+
+ENV_VARS = ("JAX_COORDINATOR_ADDRESS", "JAX_NUM_PROCESSES", "JAX_PROCESS_ID")
+
+
+def add_args(parser: argparse.ArgumentParser) -> None:
+    g = parser.add_argument_group("multi-process runs (jax.distributed; see the README)")
+    g.add_argument("--coordinator", metavar="HOST:PORT",
+                   help="address of process 0's coordinator (default $JAX_COORDINATOR_ADDRESS; under srun: SLURM's)")
+    g.add_argument("--num-processes", type=int, help="processes in the run (default $JAX_NUM_PROCESSES)")
+    g.add_argument("--process-id", type=int, help="this process's id in [0, num-processes) (default $JAX_PROCESS_ID)")
+
+
+def _under_srun() -> bool:
+    return int(os.environ.get("SLURM_NTASKS", "1")) > 1 and "SLURM_STEP_NODELIST" in os.environ
+
+
+def initialize(args: argparse.Namespace) -> int:
+    """Join the multi-process run the flags or the environment describe (if any); the number of processes.
+
+    Raises ``ValueError`` naming what is missing or out of range (before contacting anyone).
+    """
+    given = {"coordinator": args.coordinator or os.environ.get(ENV_VARS[0]),
+             "num_processes": args.num_processes, "process_id": args.process_id}
+    for name, var in (("num_processes", ENV_VARS[1]), ("process_id", ENV_VARS[2])):
+        if given[name] is None and os.environ.get(var):
+            try:
+                given[name] = int(os.environ[var])
+            except ValueError:
+                raise ValueError(f"${var} must be an integer, got {os.environ[var]!r}") from None
+    if all(v is None for v in given.values()):
+        if not _under_srun():
+            return 1
+        jax.distributed.initialize(cluster_detection_method="slurm")
+        return jax.process_count()
+    missing = [f"--{k.replace('_', '-')}" for k, v in given.items() if v is None]
+    if missing:
+        raise ValueError(f"a multi-process run needs --coordinator, --num-processes and --process-id "
+                         f"(or ${', $'.join(ENV_VARS)}): {', '.join(missing)} missing")
+    if given["num_processes"] < 1 or not 0 <= given["process_id"] < given["num_processes"]:
+        raise ValueError(f"--process-id must be in [0, --num-processes); got {given['process_id']} of "
+                         f"{given['num_processes']}")
+    if given["num_processes"] > 1:
+        jax.distributed.initialize(given["coordinator"], given["num_processes"], given["process_id"])
+    return given["num_processes"]
+
+
+def is_main() -> bool:
+    """Whether this process writes files and prints (process 0, or the only one)."""
+    return jax.process_index() == 0
+
+
+def put(tree, sharding):
+    """``tree``'s leaves placed with ``sharding``, which may span other processes' devices.
+
+    Values go through the host (NumPy; PRNG keys as key data), the form in which JAX accepts
+    data for devices of other processes (it checks that every process passes the same value).
+    Leaves already placed so are returned as they are; traced leaves get a sharding constraint.
+    """
+
+    def one(x):
+        if isinstance(x, jax.core.Tracer):
+            return jax.lax.with_sharding_constraint(x, sharding)
+        if isinstance(x, jax.Array) and x.sharding == sharding:
+            return x
+        if jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key):
+            return jax.random.wrap_key_data(one(jax.random.key_data(x)), impl=jax.random.key_impl(x))
+        return jax.device_put(np.asarray(x), sharding)
+
+    return jax.tree.map(one, tree)
+
+
+def fetch(tree):
+    """Every leaf (a ``jax.Array``, maybe sharded over several processes' devices) whole, as NumPy, on every process."""
+    if jax.process_count() == 1:
+        return jax.tree.map(np.asarray, tree)
+    return jax.tree.map(
+        lambda x: np.asarray(x if x.is_fully_addressable else multihost_utils.process_allgather(x, tiled=True)), tree)
+
+
+def stack_processes(tree):
+    """Each process's leaves (same shapes everywhere) stacked along a new leading axis of length ``process_count``."""
+    if jax.process_count() == 1:
+        return jax.tree.map(lambda x: np.asarray(x)[None], tree)
+    return jax.tree.map(lambda x: np.asarray(multihost_utils.process_allgather(np.asarray(x))), tree)
+
+
+def all_agree(ok: bool) -> bool:
+    """True on every process when ``ok`` is true on every process (one all-gather)."""
+    if jax.process_count() == 1:
+        return ok
+    return bool(np.all(multihost_utils.process_allgather(np.asarray(ok, np.int32))))

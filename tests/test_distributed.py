@@ -1,0 +1,157 @@
+"""Many devices, many processes: training and sweeps spread over them equal a single device's.
+
+Two forced host devices stand in for a GPU pair and two subprocesses joined on the loopback
+interface (a local coordinator) for two hosts; each run is a subprocess because JAX's devices
+and its distributed runtime are fixed when it starts.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import socket
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+from amodjax import distributed
+from amodjax.agents import checkpoint
+from amodjax.agents.a2c import A2CConfig, make_train
+from amodjax.cities.synthetic import grid_city
+from amodjax.core.env import AMoDEnv
+
+ROOT = Path(__file__).resolve().parents[1]
+TRAIN = ["--scenario", "grid2x2", "--steps", "4", "--episodes", "8", "--batch", "4", "--updates-per-call", "2",
+         "--seed", "5", "--eval-episodes", "2", "--val-episodes", "2", "--no-progress"]
+SWEEP = ["--scenario", "grid2x2", "grid2x3", "--steps", "4", "--episodes", "5", "--batch", "4"]
+TWO_DEVICES = {"XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _start(script: str, args: list[str], env: dict | None = None) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, str(ROOT / script), *args], env={**os.environ, **(env or {})}, cwd=ROOT,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def _finish(*procs: subprocess.Popen) -> None:
+    for p in procs:
+        _, err = p.communicate(timeout=600)
+        assert p.returncode == 0, err
+
+
+def _two_processes(script: str, args: list[str], out0: list[str], out1: list[str]) -> list[subprocess.Popen]:
+    """``script`` started as a two-process job (one CPU device each) on the loopback interface."""
+    address = f"127.0.0.1:{_free_port()}"
+    return [_start(script, [*args, *out, "--coordinator", address, "--num-processes", "2", "--process-id", str(i)])
+            for i, out in enumerate((out0, out1))]
+
+
+def test_training_on_two_devices_and_on_two_processes_equals_one_device(tmp_path):
+    _finish(_start("train.py", [*TRAIN, "--out", str(tmp_path / "two")], TWO_DEVICES),  # all devices by default
+            *_two_processes("train.py", TRAIN, ["--out", str(tmp_path / "hosts")], ["--out", str(tmp_path / "x")]))
+    assert not (tmp_path / "x").exists()  # only process 0 writes
+    summaries = {r: json.loads((tmp_path / r / "summary.json").read_text()) for r in ("two", "hosts")}
+    assert [(s["devices"], s["processes"]) for s in summaries.values()] == [(2, 1), (2, 2)]
+    # the same two updates on this process's one device (seed 5, as TRAIN says)
+    _, init, chunk = make_train(A2CConfig(episodes=8, batch=4, updates_per_call=2), AMoDEnv())
+    city = grid_city(2, 2, steps=4)
+    one, _ = chunk(init(jax.random.key(5), city), city)
+    for run in ("two", "hosts"):
+        state, _ = checkpoint.load(tmp_path / run / checkpoint.LAST, one)
+        assert int(state.update) == 2
+        for a, b in zip(jax.tree.leaves(one.params), jax.tree.leaves(state.params), strict=True):
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-6)
+    for policy in ("policy", "last", "ed"):
+        rewards = [summaries[r]["final_eval"][policy]["reward"]["mean"] for r in ("two", "hosts")]
+        assert rewards[0] == pytest.approx(rewards[1], rel=1e-5)
+
+
+def test_a_sweep_over_two_processes_gives_the_single_process_results(tmp_path):
+    policies = ["--policy", "ed", "mpc"]  # compiled and sharded; on the host, episodes split by process
+    _finish(_start("evaluate.py", [*SWEEP, *policies, "--out", str(tmp_path / "single.json")]),
+            *_two_processes("evaluate.py", [*SWEEP, *policies], ["--out", str(tmp_path / "hosts.json")],
+                            ["--out", str(tmp_path / "x.json")]))
+    assert not (tmp_path / "x.json").exists()
+    one, two = (json.loads((tmp_path / f).read_text()) for f in ("single.json", "hosts.json"))
+    assert [(r["scenario"], r["policy"]) for r in one["results"]] == [(r["scenario"], r["policy"])
+                                                                      for r in two["results"]]
+    for a, b in zip(one["results"], two["results"], strict=True):  # every episode's KPIs
+        assert a["per_episode"] == b["per_episode"], (a["scenario"], a["policy"])
+    strip = lambda table: [line.rsplit("|", 2)[0] for line in table.splitlines()]  # noqa: E731 (episodes/s differ)
+    assert strip(one["table"]) == strip(two["table"])
+
+
+def test_sharded_training_compiles_once_across_chunks_and_a_resumed_state():
+    script = textwrap.dedent("""
+        import pathlib, tempfile
+        import jax, amodjax
+        from amodjax.agents import checkpoint
+        from amodjax.agents.a2c import A2CConfig, make_train
+        from amodjax.eval.evaluation import episode_sharding
+        compiles = []
+        jax.monitoring.register_event_duration_secs_listener(
+            lambda name, *_, **__: compiles.append(name) if name.endswith("backend_compile_duration") else None)
+        env, city = amodjax.make("grid2x2", steps=4)
+        agent, init, chunk = make_train(A2CConfig(batch=4, episodes=16, updates_per_call=1), env, episode_sharding(2))
+        state, _ = chunk(init(jax.random.key(0), city), city)
+        path = pathlib.Path(tempfile.mkdtemp()) / "c.msgpack"
+        checkpoint.save(path, state, {})
+        restored = agent.place(checkpoint.load(path, agent.init(jax.random.key(0), city))[0])
+        before = len(compiles)
+        state, _ = chunk(state, city)  # the previous chunk's state
+        chunk(restored, city)  # a state read from a checkpoint
+        print(len(compiles) - before)
+    """)
+    proc = subprocess.run([sys.executable, "-c", script], env={**os.environ, **TWO_DEVICES}, cwd=ROOT,
+                          capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.split()[-1] == "0"
+
+
+def _args(**kw) -> argparse.Namespace:
+    return argparse.Namespace(**{"coordinator": None, "num_processes": None, "process_id": None, **kw})
+
+
+@pytest.mark.parametrize("kw, env, message", [
+    (dict(coordinator="127.0.0.1:1234"), {}, "--num-processes, --process-id missing"),
+    (dict(coordinator="127.0.0.1:1234", num_processes=2, process_id=2), {}, "--process-id must be in [0, "),
+    ({}, {"JAX_COORDINATOR_ADDRESS": "127.0.0.1:1234", "JAX_NUM_PROCESSES": "two"}, "$JAX_NUM_PROCESSES must be"),
+    ({}, {"JAX_COORDINATOR_ADDRESS": "127.0.0.1:1234", "JAX_NUM_PROCESSES": "2"}, "--process-id missing"),
+])
+def test_an_incomplete_multi_process_setup_is_refused_before_contacting_anyone(kw, env, message, monkeypatch):
+    for var in distributed.ENV_VARS:
+        monkeypatch.delenv(var, raising=False)
+    for var, value in env.items():
+        monkeypatch.setenv(var, value)
+    with pytest.raises(ValueError) as e:
+        distributed.initialize(_args(**kw))
+    assert message in str(e.value)
+
+
+def test_a_single_process_needs_no_runtime(monkeypatch):
+    for var in (*distributed.ENV_VARS, "SLURM_NTASKS"):
+        monkeypatch.delenv(var, raising=False)
+    assert distributed.initialize(_args()) == 1
+    assert distributed.initialize(_args(coordinator="127.0.0.1:1", num_processes=1, process_id=0)) == 1
+    assert jax.process_count() == 1 and distributed.is_main()
+    assert distributed.all_agree(True) and not distributed.all_agree(False)
+
+
+def test_an_error_on_one_process_stops_every_process(tmp_path):
+    """Process 1 is given an invalid scenario: both exit with an error instead of process 0 waiting forever."""
+    procs = _two_processes("train.py", [*TRAIN, "--out", str(tmp_path / "r")], [], ["--steps", "0"])
+    results = [p.communicate(timeout=600) for p in procs]
+    assert [p.returncode for p in procs] == [2, 2]
+    assert "another process of the run refused it" in results[0][1]
+    assert "steps must be >= 1" in results[1][1]
