@@ -58,9 +58,12 @@ def _two_processes(script: str, args: list[str], out0: list[str], out1: list[str
 
 
 def test_training_on_two_devices_and_on_two_processes_equals_one_device(tmp_path):
+    hosts = ["--out", str(tmp_path / "hosts")]  # the same directory: only process 0 writes
     _finish(_start("train.py", [*TRAIN, "--out", str(tmp_path / "two")], TWO_DEVICES),  # all devices by default
-            *_two_processes("train.py", TRAIN, ["--out", str(tmp_path / "hosts")], ["--out", str(tmp_path / "x")]))
-    assert not (tmp_path / "x").exists()  # only process 0 writes
+            *_two_processes("train.py", [*TRAIN, "--max-updates", "1"], hosts, hosts))
+    assert not (tmp_path / "hosts" / "summary.json").exists()
+    assert len((tmp_path / "hosts" / "log.csv").read_text().splitlines()) == 1 + 1  # header and update 1
+    _finish(*_two_processes("train.py", [*TRAIN, "--resume"], hosts, hosts))  # interrupted, resumed
     summaries = {r: json.loads((tmp_path / r / "summary.json").read_text()) for r in ("two", "hosts")}
     assert [(s["devices"], s["processes"]) for s in summaries.values()] == [(2, 1), (2, 2)]
     # the same two updates on this process's one device (seed 5, as TRAIN says)
