@@ -8,7 +8,7 @@ from pathlib import Path
 
 from amodjax import solvers
 from amodjax.cities import DATA_DIR_ENV, PRESETS, default_data_dir, load_scenario
-from amodjax.core.env import MATCHING_OBJECTIVES, EnvConfig
+from amodjax.core.env import FEATURES, MATCHING_OBJECTIVES, EnvConfig
 from amodjax.core.scenario import Scenario
 from amodjax.solvers import RebalancingSolver
 
@@ -47,6 +47,10 @@ def add_scenario_args(parser: argparse.ArgumentParser) -> None:
                    help=f"rebalancing solver backend (default {EnvConfig().solver.backend})")
     e.add_argument("--matching-objective", choices=MATCHING_OBJECTIVES, default=None,
                    help="matching LP objective: price (reference code, the default) or profit (paper)")
+    e.add_argument("--features", choices=FEATURES, default=None,
+                   help="node features: paper (the reference's, times 0.01; the default) or scale_free (vehicles "
+                        "per even share of the fleet, revenue per the city's mean: for policies that move "
+                        "between cities)")
     clip = e.add_mutually_exclusive_group()
     clip.add_argument("--no-clip", dest="clip", action="store_const", const=False, default=None,
                       help="do not clip the per-step matching reward at 0 (the reference clips)")
@@ -65,6 +69,7 @@ def scenario_from_args(args: argparse.Namespace, name: str | None = None) -> Sce
 def explicit_env_options(args: argparse.Namespace) -> dict:
     """The environment fields the command line sets, as ``EnvConfig`` keyword arguments."""
     given = {"matching_objective": args.matching_objective, "clip_matching_reward": args.clip,
+             "features": args.features,
              "solver": None if args.solver is None else RebalancingSolver(backend=args.solver)}
     return {k: v for k, v in given.items() if v is not None}
 

@@ -45,6 +45,8 @@ from amodjax.solvers import RebalancingSolver, rebalance
 
 MatchingObjective = Literal["price", "profit"]  # reference CPLEX model (price) / paper (price - cost)
 MATCHING_OBJECTIVES: tuple[str, ...] = get_args(MatchingObjective)
+Features = Literal["paper", "scale_free"]  # node features: the reference's, or free of fleet and price scales
+FEATURES: tuple[str, ...] = get_args(Features)
 
 
 @dataclass(frozen=True)
@@ -55,7 +57,8 @@ class EnvConfig:
     clip_matching_reward: bool = True  # reference: max(0, matching profit) per step
     arrival_delay: Literal[0, 1] = 1  # reference: idle again at t + tau + 1
     lookahead: int = 10  # observation look-ahead L (21 features per region for L = 10)
-    feature_scale: float = 0.01  # reference scales every feature by 0.01
+    feature_scale: float = 0.01  # reference scales every feature by 0.01 ("paper" features only)
+    features: Features = "paper"  # see observe(); "scale_free" for policies that move between cities
     solver: RebalancingSolver = field(default_factory=RebalancingSolver)
 
     def __post_init__(self):
@@ -66,6 +69,8 @@ class EnvConfig:
             raise ValueError(f"arrival_delay must be 0 or 1, got {self.arrival_delay!r}")
         if self.lookahead < 0:
             raise ValueError(f"lookahead must be >= 0, got {self.lookahead}")
+        if self.features not in FEATURES:
+            raise ValueError(f"features must be one of {FEATURES}, got {self.features!r}")
 
     def to_dict(self) -> dict:
         """JSON-able form (saved in checkpoints)."""
@@ -203,7 +208,13 @@ def observe(state: EnvState, scenario: Scenario, config: EnvConfig) -> jax.Array
 
     Per region i: ``m_i``; for t' = t+1..t+L: ``m_i + arrivals_i(t')`` (vehicles arriving at
     the end of step t', not cumulative, as the reference); for t' = t+1..t+L: expected revenue
-    ``sum_j lambda_ij^t' p_ij^t'`` (rates, not sampled demand).  All times ``feature_scale``.
+    ``sum_j lambda_ij^t' p_ij^t'`` (rates, not sampled demand).
+
+    ``config.features == "paper"``: all times ``feature_scale`` (the reference: 0.01), so a
+    city of 4,000 vehicles looks ten times a city of 400.  ``"scale_free"``: vehicle counts per
+    even share of the fleet (``fleet / real regions``: 1 = an even spread) and expected revenue
+    per the city's mean expected revenue of a region and step; O(1) in any city, unchanged when
+    the fleet, the demand or the prices of a city are scaled together.
     """
     lookahead = config.lookahead
     n = scenario.num_regions
@@ -213,8 +224,13 @@ def observe(state: EnvState, scenario: Scenario, config: EnvConfig) -> jax.Array
     q = jnp.concatenate([q, jnp.zeros((max(lookahead + 1 - q.shape[0], 0), n), real)])[1 : lookahead + 1]
     revenue = jnp.concatenate([scenario.expected_revenue, jnp.zeros((lookahead + 1, n), real)])
     ahead = jax.lax.dynamic_slice_in_dim(revenue, state.t + 1, lookahead)
+    if config.features == "scale_free":
+        regions = scenario.node_mask.sum()
+        share = scenario.fleet_size / regions
+        mean_revenue = scenario.expected_revenue.sum() / (regions * scenario.expected_revenue.shape[0])
+        idle, q, ahead = idle / share, q / share, ahead / jnp.maximum(mean_revenue, 1e-30)
     features = jnp.concatenate([idle[None], idle[None] + q, ahead]).T
-    return features * config.feature_scale
+    return features if config.features == "scale_free" else features * config.feature_scale
 
 
 class AMoDEnv:

@@ -136,24 +136,28 @@ def test_a_checkpoint_runs_in_its_own_environment_and_refuses_another_naming_the
     from amodjax.agents.a2c import policy_from_checkpoint
     from amodjax.core.env import EnvConfig
 
-    run = _train(tmp_path, "run", "--matching-objective", "profit", "--no-clip")
+    run = _train(tmp_path, "run", "--matching-objective", "profit", "--no-clip", "--features", "scale_free")
     with pytest.raises(ValueError, match="matching_objective: 'profit' vs 'price'"):
         policy_from_checkpoint(run, AMoDEnv(), CITY)
     with pytest.raises(ValueError, match="lookahead: 10 vs 5"):
         policy_from_checkpoint(run, AMoDEnv(EnvConfig(matching_objective="profit", clip_matching_reward=False,
-                                                      lookahead=5)), CITY)
+                                                      features="scale_free", lookahead=5)), CITY)
     common = ["--scenario", "grid2x2", "--steps", "4", "--policy", f"checkpoint:{run}", "ed", "--episodes", "2",
               "--batch", "2"]
     out = tmp_path / "eval.json"
     assert evaluate.main([*common, "--out", str(out)]) == 0
     assert "matching_objective: 'price' vs 'profit'" in capsys.readouterr().out  # said, not silent
     for row in json.loads(out.read_text())["results"]:  # ED too: the rows stay paired
-        assert (row["env"]["matching_objective"], row["env"]["clip_matching_reward"]) == ("profit", False)
+        env = row["env"]
+        assert (env["matching_objective"], env["clip_matching_reward"], env["features"]) == ("profit", False,
+                                                                                           "scale_free")
     assert evaluate.main([*common[:-5], "--episodes", "1", "--matching-objective", "profit"]) == 0  # agrees
     capsys.readouterr()
     assert evaluate.main([*common, "--clip"]) == 2
     err = capsys.readouterr().err
     assert "clip_matching_reward: False vs True" in err and "leave the option out" in err
+    assert evaluate.main([*common, "--features", "paper"]) == 2
+    assert "features: 'scale_free' vs 'paper'" in capsys.readouterr().err
     # Two checkpoints of different environments in one sweep: refused (their rows would not pair).
     envs = {"checkpoint:a": EnvConfig(), "checkpoint:b": EnvConfig(lookahead=5), "ed": None}
     monkeypatch.setattr(evaluate, "trained_env_config", envs.get)

@@ -224,6 +224,29 @@ def test_padded_regions_change_nothing():
             np.testing.assert_allclose(np.asarray(a[k]), np.asarray(b[k]), rtol=1e-5, err_msg=k)
 
 
+def test_scale_free_features_ignore_the_scale_of_fleet_and_prices():
+    """The same city with ten times the vehicles and three times the prices: the same scale-free
+    observation (the paper's differs by those factors); an even spread reads as 1 per region."""
+    from amodjax.core.scenario import pad
+
+    bigger = CITY.replace(initial_idle=CITY.initial_idle * 10, price=CITY.price * 3,
+                          expected_revenue=CITY.expected_revenue * 3)
+    scale_free, paper = E.EnvConfig(features="scale_free"), E.EnvConfig()
+    state = E.initial_state(jax.random.key(0), CITY)
+    big_state = E.initial_state(jax.random.key(0), bigger)
+    a, b = E.observe(state, CITY, scale_free), E.observe(big_state, bigger, scale_free)
+    np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(E.observe(big_state, bigger, paper))[:, 0],
+                               10 * np.asarray(E.observe(state, CITY, paper))[:, 0], rtol=1e-6)
+    assert float(a[:, 0].mean()) == pytest.approx(1.0, rel=1e-6)  # idle per even share, sums to the fleet
+    assert float(a[:, 1 + E.EnvConfig().lookahead:].mean()) == pytest.approx(1.0, rel=0.5)  # revenue O(1)
+    padded = pad(CITY, CITY.num_regions + 3)  # padding changes neither the shares nor the mean revenue
+    c = E.observe(E.initial_state(jax.random.key(0), padded), padded, scale_free)
+    np.testing.assert_allclose(np.asarray(c)[: CITY.num_regions], np.asarray(a), rtol=1e-6)
+    with pytest.raises(ValueError, match="features must be one of"):
+        E.EnvConfig(features="relative")
+
+
 @pytest.mark.parametrize("shape", [(), (1,), (3,), (4, 1)])
 def test_an_action_of_the_wrong_shape_is_rejected_not_broadcast(shape):
     scenario = grid_city(2, 2, steps=3)
