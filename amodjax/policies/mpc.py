@@ -145,23 +145,27 @@ def solve_window(
     mask: np.ndarray,  # (N,)
     delay: int = 1,
     integral_first_step: bool = True,
+    time_limit: float | None = None,
 ) -> Plan:
     """Solve the window LP with HiGHS' dual simplex (a vertex: integral by total unimodularity).
 
     If the first step's flows come back fractional and ``integral_first_step``, the LP is
-    re-solved with that step's variables integer.
+    re-solved with that step's variables integer.  ``time_limit`` (seconds per HiGHS call):
+    ``RuntimeError`` when it is reached.
     """
+    options = {} if time_limit is None else {"time_limit": time_limit}
     k, n, _ = requests.shape
     c, a_eq, b_eq, upper, (xs, xi, xj), (ys, yi, yj) = _window_lp(
         idle, in_transit, requests, weight, trip_time, rebalancing_time, cost_per_step, mask, delay)
     bounds = np.stack([np.zeros(c.size), upper], 1)
-    res = linprog(c, A_eq=a_eq, b_eq=b_eq, bounds=bounds, method="highs-ds")
+    res = linprog(c, A_eq=a_eq, b_eq=b_eq, bounds=bounds, method="highs-ds", options=options)
     if res.status != 0:
         raise RuntimeError(f"HiGHS failed on the MPC window LP: {res.message}")
     first = np.concatenate([xs == 0, ys == 0, np.zeros(c.size - xs.size - ys.size, bool)])
     fractional = np.abs(res.x - np.round(res.x))[first].max(initial=0.0) > INTEGRALITY_TOL
     if fractional and integral_first_step:
-        res = linprog(c, A_eq=a_eq, b_eq=b_eq, bounds=bounds, method="highs", integrality=first.astype(int))
+        res = linprog(c, A_eq=a_eq, b_eq=b_eq, bounds=bounds, method="highs", integrality=first.astype(int),
+                      options=options)
         if res.status != 0:
             raise RuntimeError(f"HiGHS failed on the MPC window MIP: {res.message}")
     served = np.zeros((k, n, n))
