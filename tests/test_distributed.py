@@ -57,27 +57,22 @@ def _two_processes(script: str, args: list[str], out0: list[str], out1: list[str
             for i, out in enumerate((out0, out1))]
 
 
-def test_training_on_two_devices_and_on_two_processes_equals_one_device(tmp_path):
+def test_training_on_two_processes_with_a_resume_equals_one_device(tmp_path):
     hosts = ["--out", str(tmp_path / "hosts")]  # the same directory: only process 0 writes
-    _finish(_start("train.py", [*TRAIN, "--out", str(tmp_path / "two")], TWO_DEVICES),  # all devices by default
-            *_two_processes("train.py", [*TRAIN, "--max-updates", "1"], hosts, hosts))
+    _finish(*_two_processes("train.py", [*TRAIN, "--max-updates", "1"], hosts, hosts))
     assert not (tmp_path / "hosts" / "summary.json").exists()
     assert len((tmp_path / "hosts" / "log.csv").read_text().splitlines()) == 1 + 1  # header and update 1
     _finish(*_two_processes("train.py", [*TRAIN, "--resume"], hosts, hosts))  # interrupted, resumed
-    summaries = {r: json.loads((tmp_path / r / "summary.json").read_text()) for r in ("two", "hosts")}
-    assert [(s["devices"], s["processes"]) for s in summaries.values()] == [(2, 1), (2, 2)]
+    summary = json.loads((tmp_path / "hosts" / "summary.json").read_text())
+    assert (summary["devices"], summary["processes"]) == (2, 2)
     # the same two updates on this process's one device (seed 5, as TRAIN says)
     _, init, chunk = make_train(A2CConfig(episodes=8, batch=4, updates_per_call=2), AMoDEnv())
     city = grid_city(2, 2, steps=4)
     one, _ = chunk(init(jax.random.key(5), city), city)
-    for run in ("two", "hosts"):
-        state, _ = checkpoint.load(tmp_path / run / checkpoint.LAST, one)
-        assert int(state.update) == 2
-        for a, b in zip(jax.tree.leaves(one.params), jax.tree.leaves(state.params), strict=True):
-            np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-6)
-    for policy in ("policy", "last", "ed"):
-        rewards = [summaries[r]["final_eval"][policy]["reward"]["mean"] for r in ("two", "hosts")]
-        assert rewards[0] == pytest.approx(rewards[1], rel=1e-5)
+    state, _ = checkpoint.load(tmp_path / "hosts" / checkpoint.LAST, one)
+    assert int(state.update) == 2
+    for a, b in zip(jax.tree.leaves(one.params), jax.tree.leaves(state.params), strict=True):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-6)
 
 
 def test_a_sweep_over_two_processes_gives_the_single_process_results(tmp_path):
@@ -95,10 +90,10 @@ def test_a_sweep_over_two_processes_gives_the_single_process_results(tmp_path):
     assert strip(one["table"]) == strip(two["table"])
 
 
-def test_sharded_training_compiles_once_across_chunks_and_a_resumed_state():
+def test_two_device_training_equals_one_device_and_compiles_once_across_chunks_and_a_resume():
     script = textwrap.dedent("""
         import pathlib, tempfile
-        import jax, amodjax
+        import jax, numpy as np, amodjax
         from amodjax.agents import checkpoint
         from amodjax.agents.a2c import A2CConfig, make_train
         from amodjax.eval.evaluation import episode_sharding
@@ -106,7 +101,8 @@ def test_sharded_training_compiles_once_across_chunks_and_a_resumed_state():
         jax.monitoring.register_event_duration_secs_listener(
             lambda name, *_, **__: compiles.append(name) if name.endswith("backend_compile_duration") else None)
         env, city = amodjax.make("grid2x2", steps=4)
-        agent, init, chunk = make_train(A2CConfig(batch=4, episodes=16, updates_per_call=1), env, episode_sharding(2))
+        config = A2CConfig(batch=4, episodes=16, updates_per_call=1)
+        agent, init, chunk = make_train(config, env, episode_sharding(2))
         state, _ = chunk(init(jax.random.key(0), city), city)
         path = pathlib.Path(tempfile.mkdtemp()) / "c.msgpack"
         checkpoint.save(path, state, {})
@@ -114,12 +110,19 @@ def test_sharded_training_compiles_once_across_chunks_and_a_resumed_state():
         before = len(compiles)
         state, _ = chunk(state, city)  # the previous chunk's state
         chunk(restored, city)  # a state read from a checkpoint
-        print(len(compiles) - before)
+        print("recompiled", len(compiles) - before)
+        _, init1, chunk1 = make_train(config, env)  # one device
+        one = chunk1(chunk1(init1(jax.random.key(0), city), city)[0], city)[0]
+        close = all(np.allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-6)
+                    for a, b in zip(jax.tree.leaves(one.params), jax.tree.leaves(state.params)))
+        print("devices", len(jax.tree.leaves(state.params)[0].sharding.device_set), "equal", close)
     """)
     proc = subprocess.run([sys.executable, "-c", script], env={**os.environ, **TWO_DEVICES}, cwd=ROOT,
                           capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr
-    assert proc.stdout.split()[-1] == "0"
+    recompiled, devices = proc.stdout.splitlines()[-2:]
+    assert recompiled == "recompiled 0"
+    assert devices == "devices 2 equal True"  # parameters on both devices, equal to one device's
 
 
 def _args(**kw) -> argparse.Namespace:
