@@ -44,7 +44,7 @@ from amodjax.agents.distributions import MaskedDirichlet
 from amodjax.agents.networks import KINDS, NetworkKind, init_params, make_actor_critic
 from amodjax.core.env import AMoDEnv, EnvConfig
 from amodjax.core.episode import ACTION_MODES, ActionMode, Transition, rollout
-from amodjax.core.scenario import Scenario
+from amodjax.core.scenario import Scenario, city, is_stacked
 
 EPS = float(np.finfo(np.float32).eps)  # the reference's eps in the return standardisation
 
@@ -206,9 +206,10 @@ class A2C:
 
     def init(self, key: jax.Array, scenario: Scenario) -> TrainState:
         init_key, run_key = jax.random.split(key)
-        obs, _ = self.env.reset(jax.random.key(0), scenario)
+        first = city(scenario, 0) if is_stacked(scenario) else scenario
+        obs, _ = self.env.reset(jax.random.key(0), first)
         actor, critic = self.networks(scenario)
-        params = init_params(init_key, actor, critic, obs, scenario.adjacency, scenario.node_mask)
+        params = init_params(init_key, actor, critic, obs, first.adjacency, first.node_mask)
         opt_state = {"actor": self.actor_opt.init(params["actor"]),
                      "critic": self.critic_opt.init(params["critic"])}
         return TrainState(params=params, opt_state=opt_state, update=jnp.zeros((), jnp.int32),
@@ -252,18 +253,21 @@ class A2C:
     def episode_gradients(self, params, keys: jax.Array, scenario: Scenario):
         """Gradient of the batch's mean loss and per-episode statistics, for episodes ``keys`` (B,).
 
+        ``scenario`` is one city, or per-episode cities (leading axis B) for training on several.
         With an ``episode_sharding`` each device rolls out and differentiates its own episodes
         (``shard_map``) and the gradients are summed across devices (``psum``): the
         single-device program per device, one all-reduce per update.
         """
         batch = keys.shape[0]
+        per_episode = 0 if is_stacked(scenario) else None  # vmap axis of the scenario
 
         def local(params, keys, scenario):
-            obs, actions, rewards, info = jax.vmap(lambda k: self.collect(params["actor"], k, scenario))(keys)
+            obs, actions, rewards, info = jax.vmap(lambda k, s: self.collect(params["actor"], k, s),
+                                                   in_axes=(0, per_episode))(keys, scenario)
 
             def total(params):
-                a, c, d = jax.vmap(lambda o, act, r: self.losses_and_diagnostics(params, o, act, r, scenario))(
-                    obs, actions, rewards)
+                a, c, d = jax.vmap(lambda o, act, r, s: self.losses_and_diagnostics(params, o, act, r, s),
+                                   in_axes=(0, 0, 0, per_episode))(obs, actions, rewards, scenario)
                 return (a.sum() + c.sum()) / batch, (a, c, d)
 
             # actor and critic parameters are disjoint, so one gradient of the sum gives both
@@ -284,12 +288,26 @@ class A2C:
 
         # check_vma off: the solvers' while loops start from constants that the checker would
         # want marked as varying per device; the psum makes the gradients replicated, as out_specs says
-        return jax.shard_map(per_device, mesh=self.episode_sharding.mesh, in_specs=(P(), P(axis), P()),
+        return jax.shard_map(per_device, mesh=self.episode_sharding.mesh,
+                             in_specs=(P(), P(axis), P() if per_episode is None else P(axis)),
                              out_specs=(P(), P(axis)), check_vma=False)(params, keys, scenario)
 
     def update(self, ts: TrainState, scenario: Scenario) -> tuple[TrainState, dict]:
+        """One A2C update on ``batch`` new episodes of ``scenario``: one city, or several stacked.
+
+        Several cities (a :func:`amodjax.core.scenario.stack`): episode ``i`` of update ``u``
+        runs on city ``(u * batch + i) mod C``, round-robin, so every city gets the same share
+        of the episodes (exactly, over ``C / gcd(C, batch)`` updates); the loss is the mean over
+        the batch as for one city.  ``metrics["reward_by_city"]`` (C,) is each city's mean
+        episode reward in the update (NaN for a city with no episode in it).
+        """
         cfg = self.config
         key = jax.random.fold_in(ts.run_key, ts.update)
+        cities = None
+        if is_stacked(scenario):
+            n_cities = scenario.initial_idle.shape[0]
+            cities = (ts.update * cfg.batch + jnp.arange(cfg.batch)) % n_cities
+            scenario = city(scenario, cities)  # (B, ...): each episode's own city
         grads, stats = self.episode_gradients(ts.params, jax.random.split(key, cfg.batch), scenario)
         new_params, new_opt = {}, {}
         for part, opt in (("actor", self.actor_opt), ("critic", self.critic_opt)):
@@ -313,6 +331,9 @@ class A2C:
             "log_prob_min": stats["log_prob_min"].min(),
             "sanitised_share": stats["sanitised_share"].mean(),
         }
+        if cities is not None:
+            counts = jnp.zeros(n_cities).at[cities].add(1.0)
+            metrics["reward_by_city"] = jnp.zeros(n_cities).at[cities].add(stats["reward"]) / counts
         return ts.replace(params=new_params, opt_state=new_opt, update=ts.update + 1), metrics
 
 

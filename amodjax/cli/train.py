@@ -4,6 +4,8 @@
     amodjax-train --scenario nyc4x4 --data-dir ../shared/data --episodes 16000 --out runs/nyc4
     amodjax-train --seeds 5 ...                       # seeds 0-4 trained together in one compiled run
     amodjax-train --faithful ...                      # the paper's algorithm: batch 1, lr 1e-3, no stabilisers
+    amodjax-train --scenario nyc_brooklyn chicago grid4x4 --data-dir DIR --features scale_free --batch 6 ...
+                                                      # one policy on several cities at once
 
 Writes into --out (with several seeds: into ``--out/seed_<s>/`` each, plus an across-seed
 ``summary.json`` in --out): ``checkpoint_last.msgpack`` and ``checkpoint_best.msgpack`` (atomic,
@@ -11,6 +13,13 @@ with the whole configuration), ``log.csv`` (one row per update: reward, losses, 
 concentration statistics, entropy, advantage scale, share of sanitised actions),
 ``validation.csv`` and ``summary.json`` (timings, the validation history and a final evaluation
 of the best and the last checkpoint against equal distribution on held-out demand seeds).
+
+Several cities (``--scenario A B ...``: presets, files and synthetic cities, mixed; one
+episode length): they are padded to a common number of regions and stacked, and episode ``i``
+of update ``u`` runs on city ``(u * batch + i) mod C`` (round-robin: equal shares), all under one
+compiled function.  ``log.csv`` gains a ``reward:<city>`` column per city, ``validation.csv`` a
+``gain_vs_ed_pct:<city>`` column; validations are scored by the mean over the cities of the
+reward gain vs ED, and ``summary.json``'s ``final_eval.by_city`` holds each city's evaluation.
 
 Model selection: every ``--val-every`` updates the policy's mean action is evaluated on fixed
 validation demand seeds (disjoint from training and from the final evaluation), paired with ED;
@@ -42,7 +51,7 @@ from amodjax.cli.options import add_scenario_args, env_config_from_args, scenari
 from amodjax.configs import differences
 from amodjax.core.env import AMoDEnv
 from amodjax.core.episode import ACTION_MODES, batch_rollout, episode_keys, episode_totals
-from amodjax.core.scenario import Scenario, ScenarioError
+from amodjax.core.scenario import Scenario, ScenarioError, city, stack
 from amodjax.eval.evaluation import episode_sharding, evaluate_policy, summarize
 from amodjax.io import atomic_write_text
 from amodjax.policies.heuristics import equal_distribution
@@ -57,6 +66,9 @@ VALIDATIONS_PER_RUN = 20  # default --val-every: about this many validations ove
 def parse_args(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     add_scenario_args(p)
+    for action in p._actions:  # --scenario takes one or more cities: one policy trained on all of them
+        if action.dest == "scenario":
+            action.nargs, action.default = "+", ["grid4x4"]
     t = p.add_argument_group("training")
     t.add_argument("--network", choices=KINDS, default=A2CConfig.network)
     t.add_argument("--episodes", type=int, help=f"training episodes per seed (default {A2CConfig.episodes})")
@@ -102,8 +114,10 @@ def parse_args(argv=None) -> argparse.Namespace:
 
 
 def a2c_config(args: argparse.Namespace, scenario: Scenario) -> A2CConfig:
+    if args.network == "cnn" and len(args.scenario) > 1:
+        raise ValueError("--network cnn runs on one grid: train it on one city (or use gcn or mlp)")
     if args.network == "cnn" and grid_shape(scenario) is None:
-        raise ValueError(f"--network cnn needs a grid city; {args.scenario} is not one (use gcn or mlp)")
+        raise ValueError(f"--network cnn needs a grid city; {args.scenario[0]} is not one (use gcn or mlp)")
     base = A2CConfig.faithful() if args.faithful else A2CConfig()
     lr = dict(actor_lr=args.lr, critic_lr=args.lr) if args.lr is not None else {}
     explicit = dict(episodes=args.episodes, batch=args.batch, actor_lr=args.actor_lr, critic_lr=args.critic_lr,
@@ -134,8 +148,18 @@ def validation_interval(args: argparse.Namespace, config: A2CConfig) -> int:
 
 
 def scenario_meta(args: argparse.Namespace) -> dict:
-    keys = ("scenario", "data_dir", "demand_ratio", "json_hr", "json_tstep", "beta", "steps", "city_seed")
-    return {k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items() if k in keys}
+    keys = ("data_dir", "demand_ratio", "json_hr", "json_tstep", "beta", "steps", "city_seed")
+    meta = {k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items() if k in keys}
+    return {"scenario": args.scenario[0] if len(args.scenario) == 1 else list(args.scenario), **meta}
+
+
+def training_cities(args: argparse.Namespace) -> tuple[list[str], Scenario]:
+    """The cities' names and the training scenario: the one city, or all of them stacked (padded to one N)."""
+    names = list(args.scenario)
+    if len(set(names)) != len(names):
+        raise ValueError(f"--scenario lists a city twice: {names}")
+    cities = [scenario_from_args(args, name) for name in names]
+    return names, cities[0] if len(cities) == 1 else stack(cities)
 
 
 def _read_csv(path: Path, upto: int) -> list[dict]:
@@ -178,12 +202,12 @@ def training_sharding(devices: int | None, batch: int):
     return episode_sharding(devices)
 
 
-def make_validator(agent, env: AMoDEnv, scenario: Scenario, episodes: int, seed: int):
-    """``validate(actor_params (S, ...)) -> (S,)`` mean reward of the mean action on fixed demand seeds."""
+def make_validator(agent, env: AMoDEnv, episodes: int, seed: int):
+    """``validate(actor_params (S, ...), scenario) -> (S,)`` mean reward of the mean action on fixed demand seeds."""
     keys = episode_keys(seed, episodes)
 
     @jax.jit
-    def validate(actor_params):
+    def validate(actor_params, scenario):
         def one(params):
             return episode_totals(batch_rollout(env, agent.policy(params, "mean"), keys, scenario))["reward"].mean()
 
@@ -200,8 +224,12 @@ def evaluate_seeds(agent, env: AMoDEnv, scenario: Scenario, actor_params, episod
     return [{k: v[i] for k, v in totals.items()} for i in range(len(jax.tree.leaves(actor_params)[0]))]
 
 
+def _gain(reward: float, ed_reward: float) -> float:
+    return 100 * (reward - ed_reward) / abs(ed_reward)
+
+
 def gain_pct(policy: dict, ed: dict) -> float:
-    return 100 * (policy["reward"]["mean"] - ed["reward"]["mean"]) / abs(ed["reward"]["mean"])
+    return _gain(policy["reward"]["mean"], ed["reward"]["mean"])
 
 
 def _spread(values: list[float]) -> dict:
@@ -214,7 +242,8 @@ def _spread(values: list[float]) -> dict:
 class Run:
     """Everything a training run starts from, checked before any episode (identical on every process)."""
 
-    scenario: Scenario
+    names: list[str]  # the cities trained on
+    scenario: Scenario  # the one city, or the cities stacked
     config: A2CConfig
     env: AMoDEnv
     seeds: list[int]
@@ -230,10 +259,16 @@ class Run:
     best_actor: list  # actor parameters (host) of each seed's best validated policy, None before any
     prior_wall: float
 
+    def cities(self) -> list[tuple[str, Scenario]]:
+        """(name, scenario) of every city trained on (stacked cities keep their common padding)."""
+        if len(self.names) == 1:
+            return [(self.names[0], self.scenario)]
+        return [(name, city(self.scenario, c)) for c, name in enumerate(self.names)]
+
 
 def prepare(args: argparse.Namespace) -> Run:
     """Check every option, the output directory and (``--resume``) the run to continue; raise ``ValueError``."""
-    scenario = scenario_from_args(args)
+    names, scenario = training_cities(args)
     config = a2c_config(args, scenario)
     seeds = training_seeds(args)
     val_every = validation_interval(args, config)
@@ -259,9 +294,10 @@ def prepare(args: argparse.Namespace) -> Run:
     # initialised on this process alone (placed on the devices of the run once every process agrees)
     state = jax.jit(jax.vmap(agent.init, in_axes=(0, None)))(jnp.stack([jax.random.key(s) for s in seeds]),
                                                              scenario)
-    run = Run(scenario, config, env, seeds, dirs, val_every, sharding, base_meta,
+    run = Run(names, scenario, config, env, seeds, dirs, val_every, sharding, base_meta,
               [] if args.resume else existing, state, [[] for _ in seeds], [[] for _ in seeds],
-              [{"reward": -np.inf, "update": 0} for _ in seeds], [None for _ in seeds], 0.0)
+              [{"reward": -np.inf, "gain_vs_ed_pct": -np.inf, "update": 0} for _ in seeds], [None for _ in seeds],
+              0.0)
     return resume(run) if args.resume else run
 
 
@@ -325,11 +361,17 @@ def train(args: argparse.Namespace, run: Run) -> int:
         print(f"resuming from update {int(run.state.update[0])} of {config.updates}")
     agent, _, train_chunk = make_train(config, env, run.sharding)
     chunk_seeds = jax.jit(jax.vmap(train_chunk, in_axes=(0, None, None)), static_argnums=2)
-    validate = make_validator(agent, env, scenario, args.val_episodes, args.val_seed)
+    validate = make_validator(agent, env, args.val_episodes, args.val_seed)
     state = agent.place(run.state)
     logs, vals, best, best_actor, prior_wall = run.logs, run.vals, run.best, run.best_actor, run.prior_wall
-    ed_val = float(episode_totals(jax.jit(lambda k: batch_rollout(env, equal_distribution, k, scenario))(
-        episode_keys(args.val_seed, args.val_episodes)))["reward"].mean())
+    ed_run = jax.jit(lambda k, s: episode_totals(batch_rollout(env, equal_distribution, k, s))["reward"].mean())
+    val_keys = episode_keys(args.val_seed, args.val_episodes)
+    ed_val = {name: float(ed_run(val_keys, sc)) for name, sc in run.cities()}  # per city
+    for b in best:  # a run written before validations were scored by their gain vs ED (one city)
+        if "gain_vs_ed_pct" not in b:
+            b["gain_vs_ed_pct"] = _gain(b["reward"], ed_val[run.names[0]]) if b["update"] else -np.inf
+    log_fields = LOG_FIELDS + ([f"reward:{name}" for name in run.names] if len(run.names) > 1 else [])
+    val_fields = VAL_FIELDS + ([f"gain_vs_ed_pct:{name}" for name in run.names] if len(run.names) > 1 else [])
     done = int(run.state.update[0])
     stop_at = config.updates if args.max_updates is None else min(config.updates, done + args.max_updates)
     bar = tqdm(total=config.updates, initial=done, unit="upd", disable=not (args.progress and writer),
@@ -349,26 +391,32 @@ def train(args: argparse.Namespace, run: Run) -> int:
             for i in range(len(seeds)):
                 for j in range(n):
                     u = done + j + 1
+                    by_city = {f"reward:{name}": f"{float(metrics['reward_by_city'][i, j, c]):.6g}"
+                               for c, name in enumerate(run.names) if len(run.names) > 1}
                     logs[i].append({"update": u, "episodes": u * config.batch, "wall_s": f"{wall:.3f}",
-                                    **{k: f"{float(metrics[k][i, j]):.6g}" for k in LOG_FIELDS[3:]}})
+                                    **{k: f"{float(metrics[k][i, j]):.6g}" for k in LOG_FIELDS[3:]}, **by_city})
             done += n
             if done % val_every == 0 or done == config.updates:
-                rewards = distributed.fetch(validate(state.params["actor"]))
+                # every city's validation reward, scored by the mean gain vs ED over the cities
+                rewards = {name: distributed.fetch(validate(state.params["actor"], sc)) for name, sc in run.cities()}
                 for i, d in enumerate(dirs):
-                    r = float(rewards[i])
+                    gains = {name: _gain(float(r[i]), ed_val[name]) for name, r in rewards.items()}
+                    g = float(np.mean(list(gains.values())))
+                    r = float(np.mean([float(x[i]) for x in rewards.values()]))
                     vals[i].append({"update": done, "episodes": done * config.batch, "reward": f"{r:.6g}",
-                                    "ed_reward": f"{ed_val:.6g}",
-                                    "gain_vs_ed_pct": f"{100 * (r - ed_val) / abs(ed_val):.4g}"})
-                    if r > best[i]["reward"]:
-                        best[i] = {"reward": r, "update": done}
+                                    "ed_reward": f"{np.mean(list(ed_val.values())):.6g}", "gain_vs_ed_pct": f"{g:.4g}",
+                                    **({f"gain_vs_ed_pct:{k}": f"{v:.4g}" for k, v in gains.items()}
+                                       if len(gains) > 1 else {})})
+                    if g > best[i]["gain_vs_ed_pct"]:
+                        best[i] = {"reward": r, "gain_vs_ed_pct": g, "update": done}
                         best_actor[i] = _seed_slice(host.params["actor"], i)
                         if writer:
                             checkpoint.save(d / checkpoint.BEST, _seed_slice(host, i),
                                             {**run.base_meta, "seed": seeds[i], "wall_s": wall, "best": best[i]})
             # the log first, then the checkpoint: a resumed run truncates the log to its checkpoint
             for i, d in enumerate(dirs if writer else []):
-                _write_csv(d / "log.csv", LOG_FIELDS, logs[i])
-                _write_csv(d / "validation.csv", VAL_FIELDS, vals[i])
+                _write_csv(d / "log.csv", log_fields, logs[i])
+                _write_csv(d / "validation.csv", val_fields, vals[i])
                 checkpoint.save(d / checkpoint.LAST, _seed_slice(host, i),
                                 {**run.base_meta, "seed": seeds[i], "wall_s": wall, "best": best[i]})
             bar.update(n)
@@ -390,71 +438,91 @@ def train(args: argparse.Namespace, run: Run) -> int:
     return report(args, run, agent, _host(state).params["actor"], best_actor, train_wall, first_call_s, ed_val)
 
 
-def report(args, run: Run, agent, last_actor, best_actor, train_wall: float, first_call_s, ed_val: float) -> int:
-    """Evaluate each seed's best and last policy against ED on held-out demand; write the summaries."""
-    scenario, config, env, seeds, dirs, vals, best = (run.scenario, run.config, run.env, run.seeds, run.dirs,
-                                                       run.vals, run.best)
-    # best and last of every seed in one compiled call: (2S, ...) parameters
+def report(args, run: Run, agent, last_actor, best_actor, train_wall: float, first_call_s, ed_val: dict) -> int:
+    """Evaluate each seed's best and last policy against ED on held-out demand, per city; write the summaries."""
+    config, env, seeds, dirs, vals, best = run.config, run.env, run.seeds, run.dirs, run.vals, run.best
+    # best and last of every seed in one compiled call per city: (2S, ...) parameters
     both = jax.tree.map(lambda *xs: jnp.concatenate([jnp.stack(xs[:-1]), xs[-1]]), *best_actor, last_actor)
-    per_policy = evaluate_seeds(agent, env, scenario, both, args.eval_episodes, args.eval_seed, args.action)
-    evals = {"best": per_policy[:len(seeds)], "last": per_policy[len(seeds):]}
-    ed = evaluate_policy(env, equal_distribution, scenario, args.eval_episodes, min(args.eval_episodes, 50),
-                         args.eval_seed)
-    s_ed = summarize(ed["per_episode"])
-    out = args.out
+    by_city = {}  # name -> per seed {"policy", "last", "ed", gains}
+    for name, scenario in run.cities():
+        per_policy = evaluate_seeds(agent, env, scenario, both, args.eval_episodes, args.eval_seed, args.action)
+        ed = summarize(evaluate_policy(env, equal_distribution, scenario, args.eval_episodes,
+                                       min(args.eval_episodes, 50), args.eval_seed)["per_episode"])
+        by_city[name] = []
+        for i in range(len(seeds)):
+            s_best, s_last = summarize(per_policy[i]), summarize(per_policy[len(seeds) + i])
+            by_city[name].append({"policy": s_best, "last": s_last, "ed": ed,
+                                  "reward_gain_vs_ed_pct": gain_pct(s_best, ed),
+                                  "last_reward_gain_vs_ed_pct": gain_pct(s_last, ed)})
+    common = {"checkpoint": checkpoint.BEST, "episodes": args.eval_episodes, "seed": args.eval_seed,
+              "action": args.action}
     summaries = []
     for i, (s, d) in enumerate(zip(seeds, dirs, strict=True)):
-        s_best, s_last = summarize(evals["best"][i]), summarize(evals["last"][i])
         history = [(int(r["update"]), float(r["reward"])) for r in vals[i]]
+        if len(run.names) == 1:
+            final = {**by_city[run.names[0]][i], **common}
+        else:  # the mean gain over the cities, and each city's evaluation
+            final = {key: float(np.mean([by_city[name][i][key] for name in run.names]))
+                     for key in ("reward_gain_vs_ed_pct", "last_reward_gain_vs_ed_pct")}
+            final = {**final, **common, "by_city": {name: by_city[name][i] for name in run.names}}
         summary = {
             "seed": s, "episodes": config.episodes, "updates": config.updates, "wall_s": train_wall,
-            "seeds_trained_together": len(seeds), "first_call_s": first_call_s,
+            "seeds_trained_together": len(seeds), "first_call_s": first_call_s, "cities": run.names,
             "devices": 1 if run.sharding is None else run.sharding.num_devices, "processes": jax.process_count(),
             "episodes_per_s": len(seeds) * config.episodes / max(train_wall, 1e-9),
             "config": {**run.base_meta, "seed": s},
-            "validation": {"every": run.val_every, "episodes": args.val_episodes, "seed": args.val_seed, "ed": ed_val,
+            "validation": {"every": run.val_every, "episodes": args.val_episodes, "seed": args.val_seed,
+                           "ed": ed_val[run.names[0]] if len(run.names) == 1 else ed_val,
                            "best_update": best[i]["update"], "best_reward": best[i]["reward"],
+                           "best_gain_vs_ed_pct": best[i]["gain_vs_ed_pct"],
                            "last_reward": history[-1][1],
                            "last_within_pct_of_best":
                                100 * (history[-1][1] - best[i]["reward"]) / abs(best[i]["reward"]),
                            "history": history},
-            "final_eval": {"policy": s_best, "last": s_last, "ed": s_ed,
-                           "reward_gain_vs_ed_pct": gain_pct(s_best, s_ed),
-                           "last_reward_gain_vs_ed_pct": gain_pct(s_last, s_ed),
-                           "checkpoint": checkpoint.BEST, "episodes": args.eval_episodes, "seed": args.eval_seed,
-                           "action": args.action},
+            "final_eval": final,
         }
         atomic_write_text(d / "summary.json", json.dumps(summary, indent=2))
         summaries.append(summary)
     name = "A2C-" + config.network.upper()
     print(f"trained {len(seeds)} seed(s) x {config.episodes} episodes in {train_wall:.1f} s "
           f"({summaries[0]['episodes_per_s']:.1f} episodes/s)")
-    print(f"held-out evaluation ({args.eval_episodes} episodes, {args.action} action); ED reward "
-          f"{s_ed['reward']['mean']:.1f}, served {s_ed['served_demand']['mean']:.1f}, "
-          f"rebalancing cost {s_ed['rebalancing_cost']['mean']:.1f}")
-    for sm in summaries:
-        b, la = sm["final_eval"]["policy"], sm["final_eval"]["last"]
-        print(f"  {name} seed {sm['seed']}: best (update {sm['validation']['best_update']}) reward "
-              f"{b['reward']['mean']:.1f} ({sm['final_eval']['reward_gain_vs_ed_pct']:+.2f}% vs ED), served "
-              f"{b['served_demand']['mean']:.1f}, rebalancing cost {b['rebalancing_cost']['mean']:.1f}; last "
-              f"{la['reward']['mean']:.1f} ({sm['final_eval']['last_reward_gain_vs_ed_pct']:+.2f}%)")
+    for city_name in run.names:
+        s_ed = by_city[city_name][0]["ed"]
+        where = f" on {city_name}" if len(run.names) > 1 else ""
+        print(f"held-out evaluation{where} ({args.eval_episodes} episodes, {args.action} action); ED reward "
+              f"{s_ed['reward']['mean']:.1f}, served {s_ed['served_demand']['mean']:.1f}, "
+              f"rebalancing cost {s_ed['rebalancing_cost']['mean']:.1f}")
+        for i, sm in enumerate(summaries):
+            e = by_city[city_name][i]
+            b, la = e["policy"], e["last"]
+            print(f"  {name} seed {sm['seed']}: best (update {sm['validation']['best_update']}) reward "
+                  f"{b['reward']['mean']:.1f} ({e['reward_gain_vs_ed_pct']:+.2f}% vs ED), served "
+                  f"{b['served_demand']['mean']:.1f}, rebalancing cost {b['rebalancing_cost']['mean']:.1f}; last "
+                  f"{la['reward']['mean']:.1f} ({e['last_reward_gain_vs_ed_pct']:+.2f}%)")
+    out = args.out
     if len(seeds) > 1:
+        rewards = {c: _spread([e["policy"]["reward"]["mean"] for e in by_city[c]]) for c in run.names}
+        eds = {c: by_city[c][0]["ed"]["reward"]["mean"] for c in run.names}
         across = {
             "seeds": seeds, "episodes": config.episodes, "wall_s": train_wall, "runs": [str(d) for d in dirs],
             "reward_gain_vs_ed_pct": _spread([sm["final_eval"]["reward_gain_vs_ed_pct"] for sm in summaries]),
             "last_reward_gain_vs_ed_pct": _spread([sm["final_eval"]["last_reward_gain_vs_ed_pct"]
                                                    for sm in summaries]),
-            "reward": _spread([sm["final_eval"]["policy"]["reward"]["mean"] for sm in summaries]),
-            "ed_reward": s_ed["reward"]["mean"],
+            "reward": rewards[run.names[0]] if len(run.names) == 1 else rewards,
+            "ed_reward": eds[run.names[0]] if len(run.names) == 1 else eds,
             "last_validation_within_pct_of_best": _spread([sm["validation"]["last_within_pct_of_best"]
                                                            for sm in summaries]),
         }
+        if len(run.names) > 1:
+            across["reward_gain_vs_ed_pct_by_city"] = {
+                c: _spread([e["reward_gain_vs_ed_pct"] for e in by_city[c]]) for c in run.names}
         atomic_write_text(out / "summary.json", json.dumps(across, indent=2))
         g = across["reward_gain_vs_ed_pct"]
         print(f"  across {len(seeds)} seeds: {g['mean']:+.2f}% +- {g['std']:.2f} vs ED (min {g['min']:+.2f}%, "
               f"max {g['max']:+.2f}%)   (written to {out / 'summary.json'})")
     else:
-        print(f"  reward vs ED: {summaries[0]['final_eval']['reward_gain_vs_ed_pct']:+.2f}%   "
+        mean = " (mean over the cities)" if len(run.names) > 1 else ""
+        print(f"  reward vs ED{mean}: {summaries[0]['final_eval']['reward_gain_vs_ed_pct']:+.2f}%   "
               f"(written to {dirs[0] / 'summary.json'})")
     return 0
 

@@ -335,6 +335,16 @@ def stack(scenarios: Sequence[Scenario]) -> Scenario:
     return jax.tree.map(lambda *xs: jnp.stack(xs), *padded)
 
 
+def is_stacked(scenario: Scenario) -> bool:
+    """Whether ``scenario`` holds several cities along a leading axis (:func:`stack`)."""
+    return scenario.initial_idle.ndim == 2
+
+
+def city(scenario: Scenario, index) -> Scenario:
+    """City ``index`` (an int or a traced int, or an array of them) of a stacked scenario."""
+    return jax.tree.map(lambda x: x[index], scenario)
+
+
 def _pad_horizon(s: Scenario, h: int) -> Scenario:
     """Extend the demand arrays to ``h`` steps with no demand."""
     extra = h - s.horizon
