@@ -47,8 +47,9 @@ def add_scenario_args(parser: argparse.ArgumentParser) -> None:
                    help=f"rebalancing solver backend (default {EnvConfig().solver.backend})")
     e.add_argument("--matching-objective", choices=MATCHING_OBJECTIVES, default=None,
                    help="matching LP objective: price (reference code, the default) or profit (paper)")
-    e.add_argument("--features", choices=FEATURES, default=None,
-                   help="node features: paper (the reference's, times 0.01; the default) or scale_free (vehicles "
+    e.add_argument("--features", choices=FEATURES, default=None, type=lambda text: text.replace("-", "_"),
+                   metavar="{paper,scale-free}",
+                   help="node features: paper (the reference's, times 0.01; the default) or scale-free (vehicles "
                         "per even share of the fleet, revenue per the city's mean: for policies that move "
                         "between cities)")
     clip = e.add_mutually_exclusive_group()

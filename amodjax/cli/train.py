@@ -4,7 +4,7 @@
     amodjax-train --scenario nyc4x4 --data-dir ../shared/data --episodes 16000 --out runs/nyc4
     amodjax-train --seeds 5 ...                       # seeds 0-4 trained together in one compiled run
     amodjax-train --faithful ...                      # the paper's algorithm: batch 1, lr 1e-3, no stabilisers
-    amodjax-train --scenario nyc_brooklyn chicago grid4x4 --data-dir DIR --features scale_free --batch 6 ...
+    amodjax-train --scenario nyc_brooklyn chicago grid4x4 --data-dir DIR --features scale-free --batch 6 ...
                                                       # one policy on several cities at once
 
 Writes into --out (with several seeds: into ``--out/seed_<s>/`` each, plus an across-seed

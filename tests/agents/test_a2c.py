@@ -136,7 +136,7 @@ def test_a_checkpoint_runs_in_its_own_environment_and_refuses_another_naming_the
     from amodjax.agents.a2c import policy_from_checkpoint
     from amodjax.core.env import EnvConfig
 
-    run = _train(tmp_path, "run", "--matching-objective", "profit", "--no-clip", "--features", "scale_free")
+    run = _train(tmp_path, "run", "--matching-objective", "profit", "--no-clip", "--features", "scale-free")
     with pytest.raises(ValueError, match="matching_objective: 'profit' vs 'price'"):
         policy_from_checkpoint(run, AMoDEnv(), CITY)
     with pytest.raises(ValueError, match="lookahead: 10 vs 5"):
