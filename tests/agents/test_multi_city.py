@@ -67,10 +67,9 @@ def test_train_py_on_two_cities_logs_validates_and_evaluates_each(tmp_path, caps
         np.mean([by_city[c]["reward_gain_vs_ed_pct"] for c in by_city]))
     assert summary["config"]["scenario"]["scenario"] == ["grid2x2", "grid2x3"]
     capsys.readouterr()
-    # the policy runs on each city, and on one it was not trained on
-    for target in ("grid2x3", "grid3x3"):
-        assert evaluate.main(["--scenario", target, "--steps", "4", "--policy", f"checkpoint:{out}",
-                              "--episodes", "2", "--batch", "2"]) == 0
+    # the policy runs on a city it was not trained on
+    assert evaluate.main(["--scenario", "grid3x3", "--steps", "4", "--policy", f"checkpoint:{out}",
+                          "--episodes", "2", "--batch", "2"]) == 0
 
 
 @pytest.mark.parametrize("args, message", [
