@@ -1,0 +1,114 @@
+"""Inter-city zero-shot transfer (paper Tables I-II, last row): a GCN policy trained on one city, run on another.
+
+    python experiments/zero_shot.py [--seeds 3] [--episodes 16000] [--data-dir ../shared/data]
+                                    [--features paper scale_free] [--report-only]
+
+For each pair of cities (both directions): nyc_brooklyn <-> shenzhen_downtown_west (two real
+cities) and the NYC 4x4 stand-in <-> grid4x4 (a real and a synthetic city), A2C-GNN is trained
+on each city with seeds 0 .. K-1 (``train.py --seeds K``, the default settings) and each seed's
+best validated checkpoint is evaluated, unchanged, on the other city: 50 held-out demand seeds
+(train.py's final-evaluation seeds), paired with ED and with the policies trained on that city.
+Both node-feature choices are run (``--features paper``: the reference's absolute counts and
+revenues; ``scale_free``: per fleet share and per mean revenue).
+
+Writes ``experiments/results/zero_shot.md`` and ``.json``: per direction and features, the
+reward gain vs ED of the transferred and of the target-trained policy (mean ± std over seeds)
+and the transferred policy's reward relative to the target-trained one (mean over seeds).
+Training runs go to ``runs/zero_shot/`` (``--report-only`` re-evaluates what is there).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from amodjax.cli import evaluate, train
+
+ROOT = Path(__file__).resolve().parents[1]
+RESULTS = ROOT / "experiments" / "results"
+PAIRS = [("nyc_brooklyn", "shenzhen_downtown_west"), ("nyc4x4", "grid4x4")]
+EVAL_SEED, EVAL_EPISODES = 1_000_000, 50  # train.py's held-out evaluation demand seeds
+WITHIN_PCT = 3.0  # issue 9: zero-shot within 3% of the policy trained on the target
+
+
+def train_city(city: str, features: str, args, runs: Path) -> Path:
+    out = runs / features / city
+    if not args.report_only:
+        rc = train.main(["--scenario", city, "--data-dir", str(args.data_dir), "--features", features,
+                         "--episodes", str(args.episodes), "--seeds", str(args.seeds), "--out", str(out),
+                         "--overwrite", "--no-progress"])
+        if rc != 0:
+            raise SystemExit(f"training {city} ({features}) failed with exit code {rc}")
+    return out
+
+
+def evaluate_on(target: str, runs: dict[str, Path], seeds: int, data_dir: Path, out: Path) -> dict[str, list]:
+    """Mean reward on ``target`` of ED and of every seed's checkpoint of every run (one paired sweep)."""
+    policies = ["ed"] + [f"checkpoint:{run / f'seed_{s}'}" for run in runs.values() for s in range(seeds)]
+    rc = evaluate.main(["--scenario", target, "--data-dir", str(data_dir), "--policy", *policies,
+                        "--episodes", str(EVAL_EPISODES), "--batch", str(EVAL_EPISODES), "--seed", str(EVAL_SEED),
+                        "--out", str(out)])
+    if rc != 0:
+        raise SystemExit(f"evaluating on {target} failed with exit code {rc}")
+    rewards = {r["policy"]: r["reward"]["mean"] for r in json.loads(out.read_text())["results"]}
+    by_run = {city: [rewards[f"checkpoint:{run / f'seed_{s}'}"] for s in range(seeds)] for city, run in runs.items()}
+    return {"ed": rewards["ed"], **by_run}
+
+
+def gain(rewards, ed: float) -> np.ndarray:
+    return 100 * (np.asarray(rewards) - ed) / abs(ed)
+
+
+def spread(x: np.ndarray) -> str:
+    return f"{x.mean():+.2f}% ± {x.std(ddof=1):.2f}" if x.size > 1 else f"{x.mean():+.2f}%"
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--data-dir", type=Path, default=ROOT.parent / "shared" / "data")
+    p.add_argument("--seeds", type=int, default=3)
+    p.add_argument("--episodes", type=int, default=16_000)
+    p.add_argument("--features", nargs="+", default=["paper", "scale_free"], choices=["paper", "scale_free"])
+    p.add_argument("--runs", type=Path, default=ROOT / "runs" / "zero_shot")
+    p.add_argument("--report-only", action="store_true", help="evaluate the runs already in --runs")
+    args = p.parse_args()
+    t0 = time.perf_counter()
+    rows, records = [], []
+    for features in args.features:
+        for a, b in PAIRS:
+            runs = {city: train_city(city, features, args, args.runs) for city in (a, b)}
+            for source, target in ((a, b), (b, a)):
+                r = evaluate_on(target, runs, args.seeds, args.data_dir, args.runs / features / f"on_{target}.json")
+                transferred, trained = gain(r[source], r["ed"]), gain(r[target], r["ed"])
+                vs_target = 100 * (np.mean(r[source]) - np.mean(r[target])) / abs(np.mean(r[target]))
+                ok = vs_target >= -WITHIN_PCT and bool(np.all(np.asarray(r[source]) > r["ed"]))
+                records.append({"features": features, "source": source, "target": target, "ed_reward": r["ed"],
+                                "transferred_rewards": r[source], "target_trained_rewards": r[target],
+                                "transferred_vs_target_pct": vs_target, "target_met": ok})
+                rows.append(f"| {features} | {source} -> {target} | {spread(transferred)} | {spread(trained)} | "
+                            f"{vs_target:+.2f}% | {'yes' if ok else 'no'} |")
+                print(rows[-1], flush=True)
+    runtime = time.perf_counter() - t0
+    options = "" if args.seeds == 3 and args.episodes == 16_000 else f" --seeds {args.seeds} --episodes {args.episodes}"
+    table = "\n".join([
+        f"Zero-shot transfer of A2C-GNN ({args.seeds} training seeds x {args.episodes} episodes per city; "
+        f"{EVAL_EPISODES} held-out demand seeds, paired; reward gain vs ED, mean ± std over seeds).",
+        "",
+        "| features | trained on -> run on | transferred vs ED | trained on the target vs ED | "
+        "transferred vs target-trained | within 3% and above ED on every seed |",
+        "|---|---|---|---|---|---|", *rows, "",
+        f"Runtime {runtime / 60:.1f} min (`python experiments/zero_shot.py{options}`).",
+        ""])
+    print("\n" + table)
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    (RESULTS / "zero_shot.md").write_text(table)
+    (RESULTS / "zero_shot.json").write_text(json.dumps({"seeds": args.seeds, "episodes": args.episodes,
+                                                        "runtime_s": runtime, "results": records}, indent=2))
+
+
+if __name__ == "__main__":
+    main()
