@@ -79,3 +79,10 @@ def test_train_py_on_two_cities_logs_validates_and_evaluates_each(tmp_path, caps
 def test_bad_city_lists_are_refused(args, message, tmp_path, capsys):
     assert train.main([*args, "--steps", "4", "--episodes", "4", "--out", str(tmp_path / "r")]) == 2
     assert message in capsys.readouterr().err
+
+
+def test_cities_of_different_episode_lengths_are_not_stacked():
+    from amodjax.core.scenario import ScenarioError
+
+    with pytest.raises(ScenarioError, match="different episode lengths"):
+        stack([A, grid_city(2, 2, steps=5)])
