@@ -26,6 +26,10 @@ validation demand seeds (disjoint from training and from the final evaluation), 
 ``checkpoint_best`` is the best validated policy, and ``checkpoint:RUN_DIR`` loads it.
 ``--resume`` continues an interrupted run from its last checkpoint exactly as if it had not
 been interrupted (log, validations and best checkpoint included).
+
+Devices and hosts: an update's episodes are spread over every device JAX sees (``--devices``
+limits them) and, with ``--coordinator/--num-processes/--process-id`` (or ``JAX_*`` variables, or
+``srun``), over several processes; process 0 alone writes files (README: "Many devices, many hosts").
 """
 
 from __future__ import annotations
