@@ -1,0 +1,153 @@
+"""Granularity (paper Fig. 4 left): one continuous city at 4x4 .. 20x20; GCN policies trained on 4x4, or 4x4-10x10.
+
+    python experiments/granularity.py [--seeds 3] [--episodes 16000] [--multi-episodes 4000]
+                                      [--features scale-free] [--report-only]
+
+The city is the field city (:mod:`amodjax.cities.field`): the same demand field, fleet and
+geography discretised at every granularity ``g``.  Two A2C-GNN runs, seeds 0 .. K-1 each
+(``train.py --seeds K``, the default settings, the exact ``pd`` solver):
+
+* trained on ``field4x4`` alone (``--episodes`` per seed, 2 per update as the default);
+* trained on ``field4x4 field6x6 field8x8 field10x10`` together (episodes round-robin over the
+  four; ``--multi-episodes`` per seed, ``--multi-batch`` per update: fewer than the single run,
+  because every episode then costs a 100-region step; said in the table).
+
+Each seed's best validated checkpoint runs unchanged on ``field{g}x{g}`` for g = 4, 6, ..., 20
+(paired with ED on the same held-out demand seeds: 50 episodes up to 12x12, 16 above), and
+MPC-standard (perfect foresight, HiGHS) where it is fast enough (``--mpc-up-to``, 4 episodes).
+Writes ``experiments/results/granularity.{md,json,png}``: the reward relative to ED at every g
+and relative to MPC-standard where it ran.  Training runs go to ``runs/granularity/``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from amodjax.cli import evaluate, train
+
+ROOT = Path(__file__).resolve().parents[1]
+RESULTS = ROOT / "experiments" / "results"
+SINGLE, MULTI = ["field4x4"], ["field4x4", "field6x6", "field8x8", "field10x10"]
+EVAL_SEED = 1_000_000  # train.py's held-out evaluation demand seeds
+
+
+def train_run(name: str, cities: list[str], episodes: int, batch: int, args) -> Path:
+    out = args.runs / name
+    if not args.report_only:
+        rc = train.main(["--scenario", *cities, "--solver", "pd", "--features", args.features,
+                         "--episodes", str(episodes), "--seeds", str(args.seeds), "--batch", str(batch),
+                         "--out", str(out), "--overwrite", "--no-progress"])
+        if rc != 0:
+            raise SystemExit(f"training {name} failed with exit code {rc}")
+    return out
+
+
+def evaluate_at(g: int, runs: dict[str, Path], args) -> dict:
+    """Mean rewards on field{g}x{g}: ED, every seed of every run, and MPC-standard if g <= --mpc-up-to."""
+    episodes = 50 if g <= 12 else 16
+    target = f"field{g}x{g}"
+    policies = ["ed"] + [f"checkpoint:{run / f'seed_{s}'}" for run in runs.values() for s in range(args.seeds)]
+    out = args.runs / f"eval_{target}.json"
+    rc = evaluate.main(["--scenario", target, "--policy", *policies, "--episodes", str(episodes),
+                        "--batch", str(episodes), "--seed", str(EVAL_SEED), "--out", str(out)])
+    if rc != 0:
+        raise SystemExit(f"evaluating on {target} failed with exit code {rc}")
+    rewards = {r["policy"]: r["reward"]["mean"] for r in json.loads(out.read_text())["results"]}
+    result = {"g": g, "episodes": episodes, "ed": rewards["ed"],
+              **{name: [rewards[f"checkpoint:{run / f'seed_{s}'}"] for s in range(args.seeds)]
+                 for name, run in runs.items()}}
+    if g <= args.mpc_up_to:  # the first episodes of the same demand seeds, MPC in the checkpoints' environment
+        mpc_out = args.runs / f"eval_{target}_mpc.json"
+        rc = evaluate.main(["--scenario", target, "--policy", "mpc", policies[1], "ed", "--episodes", "4",
+                            "--seed", str(EVAL_SEED), "--out", str(mpc_out)])
+        if rc != 0:
+            raise SystemExit(f"MPC on {target} failed with exit code {rc}")
+        mpc = {r["policy"]: r["reward"]["mean"] for r in json.loads(mpc_out.read_text())["results"]}
+        result["mpc_4_episodes"] = {"mpc": mpc["mpc"], "ed": mpc["ed"], "single_seed_0": mpc[policies[1]]}
+    return result
+
+
+def pct(x, ref) -> np.ndarray:
+    return 100 * (np.asarray(x, float) - ref) / abs(ref)
+
+
+def plot(rows: list[dict], names: dict[str, str], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5.5, 3.5))
+    g = [r["g"] for r in rows]
+    for key, label in names.items():
+        gains = np.array([pct(r[key], r["ed"]) for r in rows])  # (G, seeds)
+        ax.errorbar(g, gains.mean(1), yerr=gains.std(1, ddof=1) if gains.shape[1] > 1 else None, marker="o",
+                    capsize=3, label=label)
+    ax.axhline(0, color="grey", lw=0.8)
+    ax.set_xlabel("granularity g (g x g regions)")
+    ax.set_ylabel("reward vs ED (%)")
+    ax.set_xticks(g)
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=150)
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--seeds", type=int, default=3)
+    p.add_argument("--episodes", type=int, default=16_000, help="training episodes per seed on 4x4 alone")
+    p.add_argument("--multi-episodes", type=int, default=4_000, help="training episodes per seed on 4x4-10x10")
+    p.add_argument("--multi-batch", type=int, default=4, help="episodes per update on 4x4-10x10 (one per city)")
+    p.add_argument("--features", default="scale-free", choices=["paper", "scale-free"])
+    p.add_argument("--granularities", type=int, nargs="+", default=list(range(4, 21, 2)))
+    p.add_argument("--mpc-up-to", type=int, default=8, help="run MPC-standard up to this granularity")
+    p.add_argument("--runs", type=Path, default=ROOT / "runs" / "granularity")
+    p.add_argument("--report-only", action="store_true")
+    args = p.parse_args()
+    t0 = time.perf_counter()
+    runs = {"single": train_run("single_4x4", SINGLE, args.episodes, 2, args),  # the default batch
+            "multi": train_run("multi_4x4_10x10", MULTI, args.multi_episodes, args.multi_batch, args)}
+    train_s = time.perf_counter() - t0
+    rows = []
+    for g in args.granularities:
+        rows.append(evaluate_at(g, runs, args))
+        print(rows[-1], flush=True)
+    names = {"single": f"trained on 4x4 ({args.episodes} episodes)",
+             "multi": f"trained on 4x4-10x10 ({args.multi_episodes} episodes)"}
+    lines = ["| g | regions | episodes | trained on 4x4: vs ED | trained on 4x4-10x10: vs ED | "
+             "MPC-standard vs ED (4 episodes) | trained on 4x4, seed 0, vs MPC-standard (4 episodes) |",
+             "|---|---|---|---|---|---|---|"]
+    for r in rows:
+        cells = []
+        for key in ("single", "multi"):
+            gains = pct(r[key], r["ed"])
+            cells.append(f"{gains.mean():+.2f}% ± {gains.std(ddof=1):.2f}" if gains.size > 1 else f"{gains[0]:+.2f}%")
+        mpc = r.get("mpc_4_episodes")
+        mpc_cells = ([f"{pct(mpc['mpc'], mpc['ed']):+.2f}%", f"{pct(mpc['single_seed_0'], mpc['mpc']):+.2f}%"]
+                     if mpc else ["not run", "-"])
+        lines.append(f"| {r['g']} | {r['g'] ** 2} | {r['episodes']} | {cells[0]} | {cells[1]} | "
+                     f"{' | '.join(mpc_cells)} |")
+    above = {key: all(pct(r[key], r["ed"]).mean() > 0 for r in rows) for key in ("single", "multi")}
+    runtime = time.perf_counter() - t0
+    text = "\n".join([
+        f"A2C-GNN on the field city at every granularity (features {args.features}, {args.seeds} training "
+        f"seeds, mean ± std over seeds of the reward gain vs ED on held-out demand, paired).", "", *lines, "",
+        f"Above ED at every granularity: trained on 4x4 {'yes' if above['single'] else 'no'}; "
+        f"trained on 4x4-10x10 {'yes' if above['multi'] else 'no'} (the issue's target).",
+        f"Runtime {runtime / 60:.1f} min ({train_s / 60:.1f} min training) on the 2-core CPU machine.", ""])
+    print("\n" + text)
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    (RESULTS / "granularity.md").write_text(text)
+    doc = {"rows": rows, "args": {k: str(v) for k, v in vars(args).items()}, "runtime_s": runtime}
+    (RESULTS / "granularity.json").write_text(json.dumps(doc, indent=2))
+    plot(rows, names, RESULTS / "granularity.png")
+
+
+if __name__ == "__main__":
+    main()
