@@ -43,7 +43,7 @@ STEPS = 40  # episode length: long enough for MPC's default 30-step window from 
 
 
 def city_state(g: int):
-    """(env, scenario, key, obs, state after matching, state before matching, reset key) on gridGxG at step 3."""
+    """(env, scenario, key, state after step 3's matching, state before it, requests_of) on gridGxG."""
     env, scenario = amodjax.make(f"grid{g}x{g}", solver="pd", steps=STEPS)
     key = jax.random.key(1)
     obs, state = env.reset(key, scenario)

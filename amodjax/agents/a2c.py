@@ -354,9 +354,9 @@ def make_train(config: A2CConfig, env: AMoDEnv, episode_sharding=None):
         return agent, jax.jit(agent.init), train_chunk
 
     def replicated_chunk(ts: TrainState, scenario: Scenario, n: int = config.updates_per_call):
-        # inputs placed as the outputs come back, so a loaded checkpoint and the previous chunk's
-        # state share one compilation
-        return train_chunk(agent.place(ts), agent.place(scenario), n)
+        # the state placed as it comes back, so a loaded checkpoint and the previous chunk's state
+        # share one compilation (the scenario is the same object from call to call)
+        return train_chunk(agent.place(ts), scenario, n)
 
     return agent, jax.jit(agent.init, out_shardings=agent.replicated), replicated_chunk
 

@@ -105,12 +105,14 @@ def evaluate(name: str, context: PolicyContext, episodes: int, batch: int, seed:
         # episode e runs on process e % P (P processes in the run), its totals are gathered on all
         procs, share = jax.process_count(), -(-episodes // jax.process_count())
         mine = np.arange(jax.process_index(), episodes, procs)
+        local = np.zeros((len(KPIS), share), np.float32)  # this process's episodes, padded to the share
         t0 = time.perf_counter()
-        infos = HOST_RUNNERS[base](context, arg, episode_keys(seed, episodes)[mine]) if len(mine) else None
+        if len(mine):
+            infos = HOST_RUNNERS[base](context, arg, episode_keys(seed, episodes)[mine])
+            local[:, : len(mine)] = [np.asarray(infos[k]).sum(-1) for k in KPIS]
         wall = time.perf_counter() - t0
-        local = {k: np.pad(np.asarray(infos[k]).sum(-1) if len(mine) else np.zeros(0, np.float32),
-                           (0, share - len(mine))) for k in KPIS}
-        per_episode = {k: v.T.reshape(-1)[:episodes] for k, v in stack_processes(local).items()}  # (P, share)
+        gathered = stack_processes(local)  # (P, KPIs, share): episode p + P j at [p, :, j]
+        per_episode = {k: gathered[:, i].T.reshape(-1)[:episodes] for i, k in enumerate(KPIS)}
         return {"per_episode": per_episode, "compile_s": 0.0, "wall_s": wall, "episodes_per_s": episodes / wall,
                 "batch": 1}  # one episode at a time on the host
     raise KeyError(f"unknown policy '{name}' (known: {', '.join(names())}, checkpoint:PATH)")
