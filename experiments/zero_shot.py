@@ -84,8 +84,8 @@ def main() -> None:
             for source, target in ((a, b), (b, a)):
                 r = evaluate_on(target, runs, args.seeds, args.data_dir, args.runs / features / f"on_{target}.json")
                 transferred, trained = gain(r[source], r["ed"]), gain(r[target], r["ed"])
-                vs_target = 100 * (np.mean(r[source]) - np.mean(r[target])) / abs(np.mean(r[target]))
-                ok = vs_target >= -WITHIN_PCT and bool(np.all(np.asarray(r[source]) > r["ed"]))
+                vs_target = float(100 * (np.mean(r[source]) - np.mean(r[target])) / abs(np.mean(r[target])))
+                ok = vs_target >= -WITHIN_PCT and bool(np.all(np.asarray(r[source]) > r["ed"]))  # JSON-able
                 records.append({"features": features, "source": source, "target": target, "ed_reward": r["ed"],
                                 "transferred_rewards": r[source], "target_trained_rewards": r[target],
                                 "transferred_vs_target_pct": vs_target, "target_met": ok})
@@ -94,6 +94,7 @@ def main() -> None:
                 print(rows[-1], flush=True)
     runtime = time.perf_counter() - t0
     options = "" if args.seeds == 3 and args.episodes == 16_000 else f" --seeds {args.seeds} --episodes {args.episodes}"
+    options += " --report-only" if args.report_only else ""
     table = "\n".join([
         f"Zero-shot transfer of A2C-GNN ({args.seeds} training seeds x {args.episodes} episodes per city; "
         f"{EVAL_EPISODES} held-out demand seeds, paired; reward gain vs ED, mean ± std over seeds).",
@@ -101,7 +102,8 @@ def main() -> None:
         "| features | trained on -> run on | transferred vs ED | trained on the target vs ED | "
         "transferred vs target-trained | within 3% and above ED on every seed |",
         "|---|---|---|---|---|---|", *rows, "",
-        f"Runtime {runtime / 60:.1f} min (`python experiments/zero_shot.py{options}`).",
+        f"Runtime {runtime / 60:.1f} min (`python experiments/zero_shot.py{options}`"
+        f"{': evaluation of the runs already trained' if args.report_only else ''}).",
         ""])
     print("\n" + table)
     RESULTS.mkdir(parents=True, exist_ok=True)
