@@ -50,7 +50,7 @@ EPS = float(np.finfo(np.float32).eps)  # the reference's eps in the return stand
 
 
 FAITHFUL = dict(batch=1, actor_lr=1e-3, critic_lr=1e-3, episodes=16_000, max_grad_norm=None,
-                min_concentration=0.0, entropy_coef=0.0)
+                min_concentration=0.0, entropy_coef=0.0, ed_start=False)
 
 
 @dataclass(frozen=True)
@@ -72,6 +72,7 @@ class A2CConfig:
     min_concentration: float = 1.0  # added to the actor's softplus output on real regions (the reference: 0)
     entropy_coef: float = 0.0  # actor loss - entropy_coef * sum_t entropy (the reference: 0)
     grid_shape: tuple[int, int] | None = None
+    ed_start: bool = True  # MLP/CNN actors start at ED's mean action (amodjax.agents.networks); the GCN ignores it
 
     def __post_init__(self):
         if self.network not in KINDS:
@@ -180,7 +181,7 @@ class A2C:
     def networks(self, scenario: Scenario):
         """(actor, critic) flax modules for the scenario's size (the GCN's parameters fit any size)."""
         return make_actor_critic(self.config.network, num_regions=scenario.num_regions,
-                                 grid_shape=self.config.grid_shape)
+                                 grid_shape=self.config.grid_shape, ed_start=self.config.ed_start)
 
     def concentration(self, actor_params, obs: jax.Array, scenario: Scenario) -> jax.Array:
         """(N,) Dirichlet concentration at ``obs`` (N, F): the actor's output + ``min_concentration`` (real regions)."""

@@ -16,6 +16,13 @@ on input, so their values never reach real regions' outputs.
 * ``MLPActor`` / ``MLPCritic`` (A2C-MLP): flattened features, 128-64-32-32, N or 1 outputs.
 * ``CNNActor`` / ``CNNCritic`` (A2C-CNN, grid cities): features as an (nlat, nlon, F)
   image, two 3x3 convolutions (33, 44 channels, zero padding), two 128-unit layers.
+
+The MLP and CNN actors end in one dense layer with an output per region; with
+``ed_start=True`` (the default) its kernel starts at zero and its bias at
+``ED_START_LOGIT``, so the initial policy's mean action is exactly equal distribution (every
+region the same concentration) and learning starts from ED instead of from a random
+per-region preference that the flattened input cannot undo quickly.  The GCN needs no such
+start: its per-node head sees each region's own features.
 """
 
 from __future__ import annotations
@@ -28,6 +35,7 @@ import jax
 import jax.numpy as jnp
 
 CONCENTRATION_EPS = 1e-20
+ED_START_LOGIT = 2.0  # softplus(2) + 1 (the default floor) ~ 3.1 per region at the ED start
 NetworkKind = Literal["gcn", "mlp", "cnn"]  # A2C-GNN (the paper's) and its MLP / CNN baselines
 KINDS: tuple[str, ...] = get_args(NetworkKind)
 
@@ -74,17 +82,27 @@ class GCNConv(nn.Module):
         return normalized_adjacency(adjacency, mask) @ xw + bias
 
 
+def _head(outputs: int, ed_start: bool, name: str) -> nn.Dense:
+    """A last dense layer; with ``ed_start`` zero kernel and bias ``ED_START_LOGIT`` (the ED start)."""
+    if not ed_start:
+        return nn.Dense(outputs, name=name)
+    return nn.Dense(outputs, kernel_init=nn.initializers.zeros_init(),
+                    bias_init=nn.initializers.constant(ED_START_LOGIT), name=name)
+
+
 class _MLP(nn.Module):
-    """Dense layers with relu between them (none after the last)."""
+    """Dense layers with relu between them (none after the last); ``ed_start``: see :func:`_head`."""
 
     sizes: Sequence[int]
+    ed_start: bool = False
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         """x: (..., D) -> (..., sizes[-1])."""
         for i, size in enumerate(self.sizes):
-            x = nn.Dense(size, name=f"dense{i}")(x)
-            if i < len(self.sizes) - 1:
+            last = i == len(self.sizes) - 1
+            x = (_head(size, self.ed_start, f"dense{i}") if last else nn.Dense(size, name=f"dense{i}"))(x)
+            if not last:
                 x = nn.relu(x)
         return x
 
@@ -135,6 +153,7 @@ class MLPActor(nn.Module):
     """A2C-MLP actor: flattened (N*F) features, 128-64-32-32 relu -> N concentrations."""
 
     num_regions: int
+    ed_start: bool = True
 
     @nn.compact
     def __call__(self, obs: jax.Array, adjacency: jax.Array, mask: jax.Array) -> jax.Array:
@@ -142,7 +161,7 @@ class MLPActor(nn.Module):
         del adjacency
         _check_regions(obs, self.num_regions, "MLPActor")
         x = _mask_features(obs, mask).reshape(-1)  # (N*F,)
-        logits = _MLP((128, 64, 32, 32, self.num_regions), name="mlp")(x)
+        logits = _MLP((128, 64, 32, 32, self.num_regions), ed_start=self.ed_start, name="mlp")(x)
         return _concentration(logits, mask)
 
 
@@ -192,13 +211,14 @@ class CNNActor(nn.Module):
     """A2C-CNN actor for grid cities -> N concentrations."""
 
     grid_shape: tuple[int, int]
+    ed_start: bool = True
 
     @nn.compact
     def __call__(self, obs: jax.Array, adjacency: jax.Array, mask: jax.Array) -> jax.Array:
         """obs: (N, F) with N = nlat*nlon; adjacency: (N, N) unused; mask: (N,) -> concentration (N,)."""
         del adjacency
         x = _CNNTrunk(self.grid_shape, name="trunk")(obs, mask)
-        logits = nn.Dense(obs.shape[0], name="head")(x)
+        logits = _head(obs.shape[0], self.ed_start, "head")(x)
         return _concentration(logits, mask)
 
 
@@ -216,23 +236,24 @@ class CNNCritic(nn.Module):
 
 
 def make_actor_critic(
-    kind: NetworkKind, *, num_regions: int, grid_shape: tuple[int, int] | None = None
+    kind: NetworkKind, *, num_regions: int, grid_shape: tuple[int, int] | None = None, ed_start: bool = True
 ) -> tuple[nn.Module, nn.Module]:
     """(actor, critic) modules for ``kind`` in ("gcn", "mlp", "cnn").
 
     ``num_regions`` fixes the MLP/CNN output size (the GCN works for any N);
-    ``grid_shape = (nlat, nlon)`` is required for "cnn" with ``nlat * nlon == num_regions``.
+    ``grid_shape = (nlat, nlon)`` is required for "cnn" with ``nlat * nlon == num_regions``;
+    ``ed_start``: the MLP/CNN actor's initial mean action is ED (module docstring).
     """
     if kind == "gcn":
         return GNNActor(), GNNCritic()
     if kind == "mlp":
-        return MLPActor(num_regions), MLPCritic(num_regions)
+        return MLPActor(num_regions, ed_start), MLPCritic(num_regions)
     if kind == "cnn":
         if grid_shape is None:
             raise ValueError("kind='cnn' needs grid_shape=(nlat, nlon) (grid cities only)")
         grid_shape = (int(grid_shape[0]), int(grid_shape[1]))
         _check_grid(grid_shape, num_regions)
-        return CNNActor(grid_shape), CNNCritic(grid_shape)
+        return CNNActor(grid_shape, ed_start), CNNCritic(grid_shape)
     raise ValueError(f"unknown network kind {kind!r}; expected one of {KINDS}")
 
 

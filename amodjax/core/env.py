@@ -179,7 +179,13 @@ def rebalancing_step(
     key: jax.Array, state: EnvState, action: jax.Array, scenario: Scenario, config: EnvConfig
 ) -> tuple[EnvState, jax.Array]:
     """Sub-step 2: action (N,) -> desired counts -> integer rebalancing flow (N, N)."""
-    desired = desired_counts(action, state.idle, scenario.node_mask)
+    return rebalancing_to_counts(key, state, desired_counts(action, state.idle, scenario.node_mask), scenario, config)
+
+
+def rebalancing_to_counts(
+    key: jax.Array, state: EnvState, desired: jax.Array, scenario: Scenario, config: EnvConfig
+) -> tuple[EnvState, jax.Array]:
+    """Sub-step 2 from desired counts (N,) int (``sum <= idle.sum()``): the min-cost flow that meets them."""
     flow = rebalance(state.idle, desired, scenario.rebalancing_time, scenario.node_mask, key,
                      solver=config.solver)
     return apply_rebalancing(state, flow, scenario, config), flow
@@ -260,11 +266,22 @@ class AMoDEnv:
         if jnp.shape(action) != (scenario.num_regions,):  # at trace time: never broadcast a wrong shape
             raise ValueError(f"action must have shape ({scenario.num_regions},), one share per region; "
                              f"got shape {jnp.shape(action)}")
+        desired = desired_counts(action, state.idle, scenario.node_mask)
+        obs, state, reward, done, info, flow = self.step_to_counts(key, state, desired, scenario)
+        info["action_sanitised"] = ~is_valid_action(action, scenario.node_mask)
+        return obs, state, reward, done, info, flow
+
+    def step_to_counts(self, key: jax.Array, state: EnvState, desired: jax.Array, scenario: Scenario):
+        """:meth:`step_with_flow` from desired idle counts (N,) int32 instead of shares.
+
+        What the action's ``floor(a_i * idle.sum())`` (:func:`desired_counts`) would give, without
+        float rounding between: planners that choose counts (``mpc3``, the exact tri-level search)
+        step through this.  ``info`` has no ``action_sanitised``.
+        """
         config = self.config
         state_after_matching = state
-        state, flow = rebalancing_step(key, state, action, scenario, config)
+        state, flow = rebalancing_to_counts(key, state, desired, scenario, config)
         info = step_info(state_after_matching, flow, scenario, config)
-        info["action_sanitised"] = ~is_valid_action(action, scenario.node_mask)
         state = arrival_step(state)
         done = state.t >= scenario.steps
         requests = requests_at(state.demand_key, scenario.demand_rate, state.t, scenario.poisson)

@@ -31,6 +31,9 @@ Shapes: ``N`` regions, ``K`` window steps, ``Q`` queue length, ``T`` episode ste
 
 from __future__ import annotations
 
+import multiprocessing
+import os
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from typing import Literal
 
@@ -42,6 +45,7 @@ from scipy.optimize import linprog
 
 from amodjax.core.demand import episode_requests
 from amodjax.core.env import (
+    AMoDEnv,
     EnvConfig,
     apply_matching,
     apply_rebalancing,
@@ -49,7 +53,7 @@ from amodjax.core.env import (
     initial_state,
     step_info,
 )
-from amodjax.core.episode import split_episode_key
+from amodjax.core.episode import split_episode_key, split_step_key
 from amodjax.core.scenario import Scenario, to_numpy
 from amodjax.policies.registry import PolicyContext, host_runner
 
@@ -295,15 +299,122 @@ def mpc_episode(
 
 
 def mpc_episodes(
-    scenario: Scenario, keys: jax.Array, config: MPCConfig = MPCConfig(), env_config: EnvConfig = DEFAULT_ENV_CONFIG
+    scenario: Scenario, keys: jax.Array, config: MPCConfig = MPCConfig(), env_config: EnvConfig = DEFAULT_ENV_CONFIG,
+    workers: int | None = None,
 ) -> dict[str, np.ndarray]:
     """:func:`mpc_episode` for each key of ``keys`` (B,) on the host; per-step arrays (B, T)."""
-    episodes = [mpc_episode(scenario, k, config, env_config) for k in keys]
+    return run_episodes(mpc_episode, scenario, keys, config, env_config, workers)
+
+
+MIN_EPISODES_PER_WORKER = 4  # below this, spawning a worker costs more than it saves
+
+
+def default_workers() -> int:
+    """Worker processes for host-run episodes: this process's share of the cores it may use."""
+    return max(1, len(os.sched_getaffinity(0)) // jax.process_count())
+
+
+def _run_one(job) -> dict[str, np.ndarray]:
+    """One episode in a worker process (keys travel as their raw data)."""
+    episode, scenario, key_data, config, env_config = job
+    return episode(scenario, jax.random.wrap_key_data(key_data), config, env_config)
+
+
+def run_episodes(episode, scenario: Scenario, keys: jax.Array, config: MPCConfig, env_config: EnvConfig,
+                 workers: int | None = None) -> dict[str, np.ndarray]:
+    """``episode(scenario, key, config, env_config)`` for each key of ``keys`` (B,); per-step arrays (B, T).
+
+    Episodes are independent, so with ``workers > 1`` they run in that many spawned processes,
+    each a fresh interpreter (a forked JAX is not safe) that pays a few seconds of start-up and
+    compilation once; threads would share the GIL that the LP's construction holds (2 threads:
+    1.3x here).  The default, :func:`default_workers`, spawns only for at least
+    ``MIN_EPISODES_PER_WORKER`` episodes per worker, where the start-up pays.  The result is
+    the same, in the same order, for any number of workers: an episode depends on its key alone.
+    """
+    if workers is None:
+        workers = min(default_workers(), len(keys) // MIN_EPISODES_PER_WORKER)
+    workers = min(workers, len(keys))
+    if workers <= 1:
+        episodes = [episode(scenario, k, config, env_config) for k in keys]
+    else:
+        jobs = [(episode, scenario, np.asarray(jax.random.key_data(k)), config, env_config) for k in keys]
+        with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+            episodes = list(pool.map(_run_one, jobs))
     return {name: np.stack([e[name] for e in episodes]) for name in episodes[0]}
+
+
+# ------------------------------------------------------- MPC-tri-level, lower bound (mpc3)
+
+
+def planned_counts(flow: np.ndarray, idle: np.ndarray) -> np.ndarray:
+    """Idle counts (N,) after a rebalancing ``flow`` (N, N) from ``idle`` (N,), as the environment's
+    rebalancing constraint counts them (a vehicle sent to ``j`` counts at ``j``)."""
+    return idle - flow.sum(1) + flow.sum(0)
+
+
+def mpc3_episode(
+    scenario: Scenario, key: jax.Array, config: MPCConfig = MPCConfig(), env_config: EnvConfig = DEFAULT_ENV_CONFIG
+) -> dict[str, np.ndarray]:
+    """One episode of ``mpc3``: the MPC-tri-level lower bound, a valid three-step policy.
+
+    At each decision point (after the environment's own matching of step ``t``) the MPC-standard
+    window LP is solved from the current state, with step ``t``'s requests already matched (so
+    they are zero in the window), and the plan's post-rebalancing idle distribution is the
+    action: desired counts executed by the environment's min-cost rebalancing (and the next
+    step's greedy matching).  Perfect foresight, like MPC-standard; but the matching is the
+    simulator's, not the LP's, so its reward is one a three-step policy reaches: a lower bound
+    of the tri-level optimum, while MPC-standard (which also plans the matching) bounds it from
+    above.  The desired counts go in through :meth:`AMoDEnv.step_to_counts` (the shares
+    ``counts / idle.sum()`` without float rounding).  Per-step (T,) arrays with
+    :func:`amodjax.core.episode.record_kpis`' keys plus ``plan_objective`` and ``desired`` (T, N).
+    """
+    reset_key, step_keys = split_episode_key(key, scenario.steps)  # rollout's keys: the same demand and ties
+    host = to_numpy(scenario)
+    requests_all = np.asarray(episode_requests(reset_key, scenario.demand_rate, scenario.poisson))
+    c = float(host["cost_per_step"])
+    trip_time = host["trip_time"].astype(np.int64)
+    weight = host["price"].astype(np.float64) - c * trip_time if config.objective == "profit" else host["price"]
+    reb_time = host["rebalancing_time"].astype(np.int64)
+    mask = host["node_mask"].astype(bool)
+    steps, n = scenario.steps, scenario.num_regions
+    _, state = _reset_jit(env_config, reset_key, scenario)
+    infos, objectives, desired_all = [], np.zeros(steps), np.zeros((steps, n), np.int64)
+    for t in range(steps):
+        k = min(config.horizon, steps - t)
+        idle = np.asarray(state.idle, np.int64)  # after step t's matching
+        requests = requests_all[t : t + k].copy()
+        requests[0] = 0  # matched already
+        plan = solve_window(idle, np.asarray(state.in_transit, np.int64), requests, weight[t : t + k],
+                            trip_time[t : t + k], reb_time, c, mask, env_config.arrival_delay,
+                            config.integral_first_step)
+        desired = planned_counts(integral_rebalancing(plan.rebalancing[0], idle, reb_time), idle)
+        objectives[t], desired_all[t] = plan.objective, desired
+        _, env_key = split_step_key(step_keys[t])
+        _, next_state, _, _, info, _ = _step_to_counts_jit(env_config, env_key, state, jnp.asarray(desired, jnp.int32),
+                                                           scenario)
+        info["fleet"] = next_state.idle.sum() + next_state.in_transit.sum()
+        infos.append(info)
+        state = next_state
+    out = {name: np.asarray([np.asarray(info[name]) for info in infos]) for name in infos[0]}
+    out.update(plan_objective=objectives, desired=desired_all)
+    return out
+
+
+_reset_jit = jax.jit(lambda config, key, scenario: AMoDEnv(config).reset(key, scenario), static_argnums=0)
+_step_to_counts_jit = jax.jit(
+    lambda config, key, state, desired, scenario: AMoDEnv(config).step_to_counts(key, state, desired, scenario),
+    static_argnums=0)
+
+
+@host_runner("mpc3", argument="H")
+def _mpc3(context: PolicyContext, arg: str | None, keys: jax.Array) -> dict[str, np.ndarray]:
+    """MPC-tri-level lower bound: MPC-standard's planned idle distribution as the action; ``mpc3:H``."""
+    config = MPCConfig() if arg is None else MPCConfig(horizon=int(arg))
+    return run_episodes(mpc3_episode, context.scenario, keys, config, context.env.config)
 
 
 @host_runner("mpc", argument="H")
 def _mpc(context: PolicyContext, arg: str | None, keys: jax.Array) -> dict[str, np.ndarray]:
     """MPC-standard oracle (perfect foresight, HiGHS); ``mpc:H`` sets the horizon."""
     config = MPCConfig() if arg is None else MPCConfig(horizon=int(arg))
-    return mpc_episodes(context.scenario, keys, config, context.env.config)
+    return run_episodes(mpc_episode, context.scenario, keys, config, context.env.config)

@@ -202,3 +202,13 @@ def test_config_validation():
         MPCConfig(horizon=0)
     with pytest.raises(ValueError):
         MPCConfig(objective="revenue")
+
+
+def test_episodes_in_worker_processes_equal_episodes_in_this_one(city):
+    keys = jax.random.split(jax.random.key(5), 3)
+    config = MPCConfig(horizon=3)
+    here = mpc_episodes(city, keys, config, workers=1)
+    spawned = mpc_episodes(city, keys, config, workers=2)
+    assert here.keys() == spawned.keys()
+    for name in here:
+        np.testing.assert_array_equal(here[name], spawned[name])
