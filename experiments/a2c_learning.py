@@ -37,8 +37,10 @@ RESULTS = ROOT / "experiments" / "results"
 RUNS = {  # name: (train.py options, in the default list)
     "nyc4x4_gcn": (["--scenario", "nyc4x4", "--network", "gcn"], True),
     "nyc_brooklyn_gcn": (["--scenario", "nyc_brooklyn", "--network", "gcn"], True),
-    "nyc4x4_mlp": (["--scenario", "nyc4x4", "--network", "mlp"], True),
-    "nyc_brooklyn_mlp": (["--scenario", "nyc_brooklyn", "--network", "mlp"], True),
+    # the MLP as first measured (its default start, batch 2); the baseline recipe (ED start, batch 8)
+    # and its seeds are in experiments/paper_tables.py
+    "nyc4x4_mlp": (["--scenario", "nyc4x4", "--network", "mlp", "--no-ed-start"], True),
+    "nyc_brooklyn_mlp": (["--scenario", "nyc_brooklyn", "--network", "mlp", "--no-ed-start"], True),
     "nyc4x4_gcn_faithful": (["--scenario", "nyc4x4", "--network", "gcn", "--faithful"], False),
 }
 

@@ -20,9 +20,14 @@ on input, so their values never reach real regions' outputs.
 The MLP and CNN actors end in one dense layer with an output per region; with
 ``ed_start=True`` (the default) its kernel starts at zero and its bias at
 ``ED_START_LOGIT``, so the initial policy's mean action is exactly equal distribution (every
-region the same concentration) and learning starts from ED instead of from a random
-per-region preference that the flattened input cannot undo quickly.  The GCN needs no such
-start: its per-node head sees each region's own features.
+region the same concentration, 30 with the default floor: sampled actions stay near ED, and
+so does the training reward) instead of a random per-region preference.  Why: each region has
+its own output, so each region's logit takes its own noisy policy gradient (the GCN's
+shared per-node head averages them), and a region that drifts down to the concentration
+floor stays there (softplus is flat) and stops being served; from the default start
+(concentration ~1.7, samples far from ED, training reward ~25,000 on the NYC stand-in vs
+ED's ~44,000) the MLP left regions at the floor within ~1,000 updates (RESULTS.md, baselines).
+The GCN keeps the paper's initialisation.
 """
 
 from __future__ import annotations
@@ -35,7 +40,7 @@ import jax
 import jax.numpy as jnp
 
 CONCENTRATION_EPS = 1e-20
-ED_START_LOGIT = 2.0  # softplus(2) + 1 (the default floor) ~ 3.1 per region at the ED start
+ED_START_LOGIT = 29.0  # softplus(29) + 1 (the default floor) = 30 per region: samples near ED, its reward
 NetworkKind = Literal["gcn", "mlp", "cnn"]  # A2C-GNN (the paper's) and its MLP / CNN baselines
 KINDS: tuple[str, ...] = get_args(NetworkKind)
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 
 import jax
@@ -32,9 +33,28 @@ def test_standardized_returns_match_the_reference_formula():
     np.testing.assert_allclose(np.asarray(standardized_returns(rewards, gamma)), expected, rtol=1e-5)
 
 
+@pytest.mark.parametrize("network", ["mlp", "cnn"])
+def test_mlp_and_cnn_start_at_equal_distribution(network):
+    """ED start: at initialisation the mean action is ED's on any observation (all concentrations equal)."""
+    config = A2CConfig(network=network, grid_shape=grid_shape(CITY) if network == "cnn" else None)
+    agent, init, _ = make_train(config, AMoDEnv())
+    actor = init(jax.random.key(0), CITY).params["actor"]
+    for key in jax.random.split(jax.random.key(1), 3):
+        obs = jax.random.uniform(key, (CITY.num_regions, 21))
+        conc = np.asarray(agent.concentration(actor, obs, CITY))
+        np.testing.assert_allclose(conc, conc[0], rtol=1e-6)
+        assert conc[0] == pytest.approx(30.0, rel=1e-3)
+    random_start = make_train(dataclasses.replace(config, ed_start=False), AMoDEnv())
+    conc = np.asarray(random_start[0].concentration(random_start[1](jax.random.key(0), CITY).params["actor"],
+                                                     obs, CITY))
+    assert np.ptp(conc) > 1e-4  # the paper's start: region preferences from random weights
+
+
 @pytest.mark.parametrize("network", ["gcn", "mlp", "cnn"])
 def test_one_update_decreases_the_loss_on_a_fixed_batch(network):
-    config = A2CConfig(network=network, batch=4, episodes=4, actor_lr=1e-4, critic_lr=1e-3,
+    # ed_start=False: a random head, so that the first step moves every layer (the ED start's zero
+    # head passes no gradient to the layers below it on the first update)
+    config = A2CConfig(network=network, batch=4, episodes=4, actor_lr=1e-4, critic_lr=1e-3, ed_start=False,
                        grid_shape=grid_shape(CITY) if network == "cnn" else None)
     agent, init, _ = make_train(config, AMoDEnv())
     ts = init(jax.random.key(0), CITY)
