@@ -36,11 +36,14 @@ Our reading / simplification of "Learning to operate a fleet of cars":
   times; ties, and states with no such cell, go to the offset closest to 0, so an untrained
   table is exactly the ED policy.
 
-Status (measured, 960 training episodes, 20 evaluation episodes, seed 0): the learned greedy
-policy is still clearly *worse* than ED and than no rebalancing (grid_city(): 971 vs ED 2592,
-none 2422; NYC 4x4 stand-in: 28110 vs ED 44473, none 41774).  Likely causes: the shared global
-reward is very noisy for one node's action, the coarse state aliases, and max-over-noisy-estimates
-bias; the hyper-parameters are not tuned.
+Status (``python experiments/cql_study.py``, NYC 4x4 stand-in, 20 held-out episodes vs ED): the
+old settings (3,000 episodes, alpha 0.1, gamma 0.97) learned a greedy policy 27% below ED, the
+untrained table's policy.  The shared global reward is very noisy for one node's action, and the
+greedy choice over noisy estimates picks whichever happened to come out high.  More data and a
+smaller step are what helped (20,000 episodes, alpha 0.05, gamma 0.9: -2.0% vs ED, with 70% of
+the greedy node decisions away from ED's split, so a learned policy, not ED by default);
+a confidence margin on the greedy choice, a time phase in the state and a per-step reward
+baseline were tried and did not help.
 
 Simplifications vs Fluri et al.: a binary coordinate bisection instead of their hand-made
 hierarchy, a two-feature state, offsets relative to ED instead of absolute fractions, and the
@@ -70,10 +73,10 @@ TRAINING_SEED = 2**31 - 7  # disjoint from the evaluation demand seeds (small in
 class CQLConfig:
     """Hyper-parameters of a CQL training run (hashable)."""
 
-    episodes: int = 3000
+    episodes: int = 20_000  # cheap (vmapped): ~1-2 min on the NYC stand-in, 2 cores
     batch: int = 32  # episodes per vmapped batch; their TD errors are averaged per cell
-    alpha: float = 0.1
-    gamma: float = 0.97
+    alpha: float = 0.05  # was 0.1: halving the step halved the loss against ED (RESULTS.md, CQL)
+    gamma: float = 0.9  # was 0.97: the value of a rebalancing move shows within a few steps
     epsilon: float = 0.1  # exploration at the start, decays linearly to epsilon_final
     epsilon_final: float = 0.01
     bins: int = 5  # bins per state feature (bins**2 states per node)
@@ -269,7 +272,14 @@ def behaviour_policy(table: CQLTable, epsilon: jax.Array) -> tuple[Policy, Calla
 
 
 def train_cql(env: AMoDEnv, scenario: Scenario, key: jax.Array, config: CQLConfig = CQLConfig()) -> CQLTable:
-    """Learn the cascade's Q tables on ``scenario`` from ``config.episodes`` episodes (deterministic in ``key``).
+    """The Q tables :func:`learn_cql` learns (deterministic in ``key``)."""
+    return learn_cql(env, scenario, key, config)[0]
+
+
+def learn_cql(env: AMoDEnv, scenario: Scenario, key: jax.Array,
+              config: CQLConfig = CQLConfig()) -> tuple[CQLTable, jax.Array]:
+    """Learn the cascade's Q tables on ``scenario`` from ``config.episodes`` episodes (deterministic in ``key``);
+    (table, learning curve: (batches,) mean episode reward of each training batch, exploration included).
 
     Each batch of ``config.batch`` episodes is played by the shared episode loop
     (:func:`amodjax.core.episode.batch_rollout`) with the epsilon-greedy cascade of the table as
@@ -307,14 +317,25 @@ def train_cql(env: AMoDEnv, scenario: Scenario, key: jax.Array, config: CQLConfi
             targets = ((reward - baseline) / scale)[:, None] + bootstrap * best_next
             return td_update(q, visits, states, actions, targets, config.alpha), None
 
-        return jax.lax.scan(learn, (q, visits), recorded)[0], None
+        return jax.lax.scan(learn, (q, visits), recorded)[0], recorded[2].sum(0).mean()
 
     progress = jnp.arange(n_batches) / max(n_batches - 1, 1)
     epsilons = config.epsilon + (config.epsilon_final - config.epsilon) * progress
     batch_keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.arange(n_batches))
-    run = jax.jit(lambda tables: jax.lax.scan(batch_step, tables, (batch_keys, epsilons))[0])
-    q, visits = run((table.q, table.visits))
-    return table.replace(q=q, visits=visits)
+    run = jax.jit(lambda tables: jax.lax.scan(batch_step, tables, (batch_keys, epsilons)))
+    (q, visits), curve = run((table.q, table.visits))
+    return table.replace(q=q, visits=visits), curve
+
+
+def non_ed_share(env: AMoDEnv, table: CQLTable, scenario: Scenario, keys: jax.Array) -> jax.Array:
+    """() share of the greedy policy's node decisions, over the states it visits in the episodes of
+    ``keys`` (B,), that are not ED's split (offset 0): how far the learned policy is from ED."""
+    ed_action = jnp.argmin(jnp.abs(table.offsets))
+
+    def record(tr: Transition):
+        return greedy_actions(table, table.q, table.visits, node_states(table, tr.state, scenario)) != ed_action
+
+    return batch_rollout(env, cql_policy(table), keys, scenario, record).mean()
 
 
 # -- registry ---------------------------------------------------------------------------------
@@ -322,13 +343,17 @@ def train_cql(env: AMoDEnv, scenario: Scenario, key: jax.Array, config: CQLConfi
 _TRAINED: dict[tuple, tuple[Scenario, CQLTable]] = {}
 
 
-@policy("cql", argument="EPISODES")
+@policy("cql", argument="EPISODES[:SEED]")
 def _cql(context: PolicyContext, arg: str | None) -> Policy:
-    """Cascaded tabular Q-learning, trained on the fly (fixed seed); ``cql:EPISODES`` sets the budget."""
-    config = CQLConfig() if arg is None else CQLConfig(episodes=int(arg))
-    cache_key = (id(context.scenario), config.episodes, context.env.config)
+    """Cascaded tabular Q-learning, trained on the fly; ``cql:EPISODES`` sets the budget, ``cql:EPISODES:SEED``
+    the training seed too (default 0)."""
+    episodes, _, seed = (arg or "").partition(":")
+    config = CQLConfig() if not episodes else CQLConfig(episodes=int(episodes))
+    seed = int(seed or 0)
+    cache_key = (id(context.scenario), config.episodes, seed, context.env.config)
     cached = _TRAINED.get(cache_key)
     if cached is None or cached[0] is not context.scenario:
-        table = train_cql(context.env, context.scenario, jax.random.key(TRAINING_SEED), config)
+        table = train_cql(context.env, context.scenario, jax.random.fold_in(jax.random.key(TRAINING_SEED), seed),
+                          config)
         cached = _TRAINED[cache_key] = (context.scenario, table)
     return cql_policy(cached[1])

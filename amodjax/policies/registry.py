@@ -43,6 +43,7 @@ POLICIES: dict[str, PolicyFactory] = {}
 HOST_RUNNERS: dict[str, HostRunner] = {}
 ARGUMENTS: dict[str, str | None] = {}  # name -> what its ":ARG" is ("PATH", "H", ...), None = takes none
 INTEGER_ARGUMENTS = ("H", "EPISODES")  # argument names that must be positive integers
+SEEDED_ARGUMENTS = ("EPISODES[:SEED]",)  # a positive integer, optionally ":" and a training seed >= 0
 
 
 def policy(name: str, argument: str | None = None):
@@ -87,6 +88,11 @@ def check_name(name: str) -> str:
         raise ValueError(f"policy {base!r} needs a path: {base}:PATH")
     if expected in INTEGER_ARGUMENTS and arg is not None and not (arg.isdigit() and int(arg) > 0):
         raise ValueError(f"{base}:{expected} needs a positive integer {expected}, got {arg!r}")
+    if expected in SEEDED_ARGUMENTS and arg is not None:
+        first, _, seed = arg.partition(":")
+        if not (first.isdigit() and int(first) > 0) or (":" in arg and not seed.isdigit()):
+            raise ValueError(f"{base}:{expected} needs a positive integer, optionally followed by ':' and a "
+                             f"training seed >= 0 (e.g. {base}:3000:1), got {arg!r}")
     return name
 
 

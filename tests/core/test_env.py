@@ -11,6 +11,7 @@ import pytest
 from amodjax.cities.city_json import load_city
 from amodjax.cities.synthetic import grid_city
 from amodjax.core import env as E
+from amodjax.core.actions import desired_counts
 from amodjax.core.demand import episode_requests
 from amodjax.core.episode import batch_rollout, rollout
 from amodjax.core.scenario import to_numpy
@@ -253,3 +254,16 @@ def test_an_action_of_the_wrong_shape_is_rejected_not_broadcast(shape):
     obs, state = E.AMoDEnv().reset(jax.random.key(0), scenario)
     with pytest.raises(ValueError, match=r"action must have shape \(4,\)"):
         E.AMoDEnv().step(jax.random.key(1), state, jnp.ones(shape) / 4, scenario)
+
+
+def test_stepping_to_counts_equals_stepping_to_the_action_that_gives_them():
+    """step_to_counts(floor(a * idle)) is step_with_flow(a): the same state, KPIs and flow."""
+    scenario = grid_city(3, 3, steps=4)
+    env = E.AMoDEnv()
+    _, state = jax.jit(env.reset)(jax.random.key(0), scenario)
+    action = jax.random.dirichlet(jax.random.key(1), jnp.ones(9))
+    by_action = jax.jit(env.step_with_flow)(jax.random.key(2), state, action, scenario)
+    counts = desired_counts(action, state.idle, scenario.node_mask)
+    by_counts = jax.jit(env.step_to_counts)(jax.random.key(2), state, counts, scenario)
+    info = {k: v for k, v in by_action[4].items() if k != "action_sanitised"}
+    chex.assert_trees_all_equal((by_action[:4], info, by_action[5]), (by_counts[:4], by_counts[4], by_counts[5]))

@@ -5,13 +5,23 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from amodjax.cities.synthetic import grid_city
 from amodjax.core.env import AMoDEnv
 from amodjax.core.scenario import pad
 from amodjax.eval.evaluation import evaluate_policy
 from amodjax.policies import equal_distribution, registry
-from amodjax.policies.cql import CQLConfig, bisection_tree, cql_policy, empty_table, leaf_distribution, train_cql
+from amodjax.policies.cql import (
+    CQLConfig,
+    bisection_tree,
+    cql_policy,
+    empty_table,
+    leaf_distribution,
+    learn_cql,
+    non_ed_share,
+    train_cql,
+)
 
 SMALL = CQLConfig(episodes=8, batch=4)
 
@@ -69,3 +79,20 @@ def test_registry_entry_trains_once_and_evaluates():
     size = len(cql._TRAINED)
     registry.evaluate("cql:8", context, episodes=2, batch=2, seed=0)
     assert len(cql._TRAINED) == size
+    registry.evaluate("cql:8:1", context, episodes=2, batch=2, seed=0)  # another training seed: another table
+    assert len(cql._TRAINED) == size + 1
+    for bad in ("cql:0", "cql:8:", "cql:8:x", "cql:x:1"):
+        with pytest.raises(ValueError, match="training seed"):
+            registry.check_name(bad)
+
+
+def test_learning_curve_and_the_share_of_decisions_that_differ_from_ed():
+    scenario = grid_city(2, 2, steps=5)
+    env = AMoDEnv()
+    config = CQLConfig(episodes=64, batch=8, min_visits=1)
+    table, curve = learn_cql(env, scenario, jax.random.key(3), config)
+    assert curve.shape == (8,) and np.isfinite(np.asarray(curve)).all()
+    keys = jax.random.split(jax.random.key(0), 4)
+    assert float(non_ed_share(env, empty_table(scenario, config), scenario, keys)) == 0.0  # untrained = ED
+    share = float(non_ed_share(env, table, scenario, keys))
+    assert 0.0 < share <= 1.0
