@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import os
+import shutil
+import tempfile
 from pathlib import Path
 
 import pytest
@@ -19,3 +21,28 @@ def data_dir() -> Path:
     if not path.is_dir():
         pytest.skip(f"real-data folder not found: {path} (set AMODJAX_DATA_DIR)")
     return path
+
+
+CACHE_OPTIONS = {"jax_persistent_cache_min_compile_time_secs": 0.2, "jax_persistent_cache_min_entry_size_bytes": 0}
+
+
+def pytest_configure(config):
+    """One persistent JAX compilation cache for the whole session: many tests compile the same
+    tiny programs (training runs of one configuration, rollouts of one city), and a hit skips
+    XLA's compiler.  The main process makes a fresh directory (removed at the end, so timings never
+    depend on an earlier run) and names it in the environment, which the xdist workers and every
+    process a test starts inherit; JAX reads these variables when it is imported."""
+    if "JAX_COMPILATION_CACHE_DIR" not in os.environ:  # the main process (workers inherit it)
+        config._jax_cache = tempfile.mkdtemp(prefix="amodjax-jax-cache-")
+        os.environ.update({"JAX_COMPILATION_CACHE_DIR": config._jax_cache,
+                           **{name.upper(): str(value) for name, value in CACHE_OPTIONS.items()}})
+    import jax
+
+    jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
+    for name, value in CACHE_OPTIONS.items():
+        jax.config.update(name, value)
+
+
+def pytest_unconfigure(config):
+    if getattr(config, "_jax_cache", None):
+        shutil.rmtree(config._jax_cache, ignore_errors=True)
