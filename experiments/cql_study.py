@@ -2,11 +2,12 @@
 
     python experiments/cql_study.py [--data-dir ../shared/data] [--scenario nyc4x4] [--only NAME ...]
 
-Trains each setting below once (training seed 0 of the ``cql`` policy) and evaluates its greedy
-policy on 20 held-out demand seeds (1,000,000+) paired with ED; reports the reward gain vs ED,
-the share of the greedy node decisions (over the states it visits) that are not ED's split, and
-the learning curve (training batches' mean episode reward, exploration included, in fifths of
-the run).  Writes ``experiments/results/cql_study_<scenario>.{md,json}``.
+Trains each setting below with training seeds 0 .. K-1 (those of ``cql:EPISODES:SEED``) and
+evaluates each greedy policy on 20 held-out demand seeds (1,000,000+) paired with ED; reports the
+reward gain vs ED (mean ± std over the training seeds), the share of the greedy node decisions
+(over the states it visits) that are not ED's split, and the learning curve (training batches'
+mean episode reward, exploration included, in fifths of the run, mean over seeds).
+Writes ``experiments/results/cql_study_<scenario>.{md,json}``.
 """
 
 from __future__ import annotations
@@ -30,8 +31,7 @@ SETTINGS = {
     "before (3k episodes, alpha 0.1, gamma 0.97)": CQLConfig(episodes=3000, alpha=0.1, gamma=0.97),
     "20k episodes, alpha 0.1, gamma 0.9": CQLConfig(episodes=20_000, alpha=0.1, gamma=0.9),
     "default (20k episodes, alpha 0.05, gamma 0.9)": CQLConfig(),
-    "40k episodes, alpha 0.05, gamma 0.9": CQLConfig(episodes=40_000),
-    "40k episodes, alpha 0.02, gamma 0.9": CQLConfig(episodes=40_000, alpha=0.02),
+    "20k episodes, alpha 0.02, gamma 0.9": CQLConfig(alpha=0.02),
 }
 EVAL_EPISODES, EVAL_SEED = 20, 1_000_000
 
@@ -40,6 +40,7 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--data-dir", type=Path, default=ROOT.parent / "shared" / "data")
     p.add_argument("--scenario", default="nyc4x4")
+    p.add_argument("--seeds", type=int, default=3)
     p.add_argument("--only", nargs="*", choices=sorted(SETTINGS))
     args = p.parse_args()
     scenario = load_scenario(args.scenario, data_dir=args.data_dir)
@@ -50,26 +51,31 @@ def main() -> None:
     for name, config in SETTINGS.items():
         if args.only and name not in args.only:
             continue
-        t0 = time.perf_counter()
-        table, curve = learn_cql(env, scenario, jax.random.fold_in(jax.random.key(TRAINING_SEED), 0), config)
-        train_s = time.perf_counter() - t0
-        run = evaluate_policy(env, cql_policy(table), scenario, EVAL_EPISODES, EVAL_EPISODES, EVAL_SEED)
-        reward = float(np.mean(run["per_episode"]["reward"]))
-        share = float(non_ed_share(env, table, scenario, jax.random.split(jax.random.key(EVAL_SEED), 8)))
-        fifths = [float(c.mean()) for c in np.array_split(np.asarray(curve), 5)]
-        rows.append({"setting": name, "config": config.__dict__, "train_s": train_s, "reward": reward,
-                     "ed_reward": ed_reward, "gain_vs_ed_pct": 100 * (reward / ed_reward - 1),
-                     "non_ed_share": share, "curve_fifths": fifths})
-        print(f"{name}: {rows[-1]['gain_vs_ed_pct']:+.2f}% vs ED, non-ED decisions {share:.0%}, "
-              f"{train_s:.0f} s", flush=True)
-    lines = [f"CQL on {args.scenario}: greedy policy vs ED on {EVAL_EPISODES} held-out demand seeds "
-             f"(ED {ed_reward:.0f}); training seed 0.", "",
-             "| setting | train s | reward | vs ED | greedy decisions not ED's split | "
-             "training reward by fifth of the run (exploring) |", "|---|---|---|---|---|---|"]
+        gains, shares, curves, train_s = [], [], [], 0.0
+        for seed in range(args.seeds):
+            t0 = time.perf_counter()
+            table, curve = jax.block_until_ready(
+                learn_cql(env, scenario, jax.random.fold_in(jax.random.key(TRAINING_SEED), seed), config))
+            train_s += time.perf_counter() - t0
+            run = evaluate_policy(env, cql_policy(table), scenario, EVAL_EPISODES, EVAL_EPISODES, EVAL_SEED)
+            gains.append(100 * (float(np.mean(run["per_episode"]["reward"])) / ed_reward - 1))
+            shares.append(float(non_ed_share(env, table, scenario, jax.random.split(jax.random.key(EVAL_SEED), 8))))
+            curves.append([float(c.mean()) for c in np.array_split(np.asarray(curve), 5)])
+            print(f"{name}, seed {seed}: {gains[-1]:+.2f}% vs ED, non-ED decisions {shares[-1]:.0%}", flush=True)
+        rows.append({"setting": name, "config": config.__dict__, "train_s_per_seed": train_s / args.seeds,
+                     "ed_reward": ed_reward, "gain_vs_ed_pct": gains, "non_ed_share": shares,
+                     "curve_fifths": np.mean(curves, 0).tolist()})
+    lines = [f"CQL on {args.scenario}: greedy policy vs ED (reward {ed_reward:.0f}) on {EVAL_EPISODES} held-out "
+             f"demand seeds, paired; training seeds 0-{args.seeds - 1}.", "",
+             "| setting | train s per seed | vs ED, mean ± std over seeds (each seed) | "
+             "greedy decisions not ED's split | training reward by fifth of the run (exploring) |",
+             "|---|---|---|---|---|"]
     for r in rows:
+        g = np.asarray(r["gain_vs_ed_pct"])
+        each = ", ".join(f"{x:+.1f}" for x in g)
         curve = " / ".join(f"{c:.0f}" for c in r["curve_fifths"])
-        lines.append(f"| {r['setting']} | {r['train_s']:.0f} | {r['reward']:.0f} | {r['gain_vs_ed_pct']:+.2f}% | "
-                     f"{r['non_ed_share']:.0%} | {curve} |")
+        lines.append(f"| {r['setting']} | {r['train_s_per_seed']:.0f} | {g.mean():+.2f}% ± {g.std(ddof=1):.2f} "
+                     f"({each}) | {np.mean(r['non_ed_share']):.0%} | {curve} |")
     out = ROOT / "experiments" / "results" / f"cql_study_{args.scenario}"
     out.with_suffix(".md").write_text("\n".join(lines) + "\n")
     out.with_suffix(".json").write_text(json.dumps(rows, indent=1, default=list))
