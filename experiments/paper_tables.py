@@ -17,9 +17,9 @@ the paper's Chengdu, whose data is not public):
    (the upper bound) and ``mpc3`` (MPC-tri-level lower bound), horizon 30 both.
 3. Writes ``experiments/results/paper_table_<city>.{json,md,csv}`` (one row per policy and seed,
    from ``evaluate.py``) and ``experiments/results/paper_tables.{md,json}``: per method the mean
-   over training seeds with the standard deviation across them, against ED (paired, per
-   episode), against the MPC-tri-level lower bound and against MPC-standard; and CQL's share
-   of decisions where its greedy action differs from ED's split.
+   over training seeds with the standard deviation across them, against ED (the same
+   episodes), against the MPC-tri-level lower bound and against MPC-standard.  CQL's learning
+   curve and the share of its decisions that differ from ED's split: experiments/cql_study.py.
 """
 
 from __future__ import annotations
@@ -46,6 +46,7 @@ TRAINING = {  # kind: train.py options
     "cnn": ["--network", "cnn", "--batch", "8", "--val-every", "25", "--updates-per-call", "25", "--episodes", "4000"],
 }
 LABELS = {"gcn": "A2C-GNN", "mlp": "A2C-MLP", "cnn": "A2C-CNN", "cql": "CQL"}
+LEARNED = set(LABELS.values())  # rows with training seeds
 CQL_EPISODES = 20_000  # CQLConfig's default, named in the policy so the table says it
 HELD_OUT = ["--episodes", "50", "--batch", "50", "--seed", "1000000"]
 
@@ -126,10 +127,11 @@ def markdown(rows: list[dict], bracket: dict) -> str:
                   f"Held-out: 50 demand seeds (1,000,000+), paired. MPC-tri-level is bracketed: "
                   f"lower bound `mpc3` {b['mpc3']:.0f} <= tri-level optimum <= MPC-standard {b['mpc']:.0f} "
                   f"(gap {b['gap_pct']:.2f}%).", "",
-                  "| method | seeds | reward (mean over seeds ± std) | vs ED | vs MPC-tri-level (lower bound) | "
-                  "vs MPC-standard | served | rebalancing cost |", "|" + "---|" * 8]
+                  "| method | training seeds | reward (mean over seeds ± std across them) | vs ED | "
+                  "vs MPC-tri-level (lower bound) | vs MPC-standard | served | rebalancing cost |", "|" + "---|" * 8]
         for r in (r for r in rows if r["city"] == city):
-            lines.append(f"| {r['method']} | {r['seeds']} | {r['reward']:.0f} ± {r['reward_std_over_seeds']:.0f} | "
+            reward = f"{r['reward']:.0f}" + (f" ± {r['reward_std_over_seeds']:.0f}" if r["seeds"] > 1 else "")
+            lines.append(f"| {r['method']} | {r['seeds'] if r['method'] in LEARNED else '-'} | {reward} | "
                          f"{spread(r['vs_ed_pct'])} | {spread(r['vs_mpc3_pct'])} | {spread(r['vs_mpc_pct'])} | "
                          f"{r['served']:.0f} | {r['rebalancing_cost']:.0f} |")
         lines.append("")

@@ -23,7 +23,7 @@ from amodjax.policies.cql import (
     train_cql,
 )
 
-SMALL = CQLConfig(episodes=8, batch=4)
+SMALL = CQLConfig(episodes=16, batch=4, min_visits=1, epsilon=0.5)  # explores: non-ED cells get visits
 
 
 def test_hierarchy_covers_each_real_region_once():
@@ -59,11 +59,16 @@ def test_untrained_table_is_equal_distribution():
 
 
 def test_training_is_deterministic_and_learns():
+    """Same key, same table; a learning curve per batch; the greedy policy leaves ED's split."""
     scenario = grid_city(2, 2, steps=5)
     env = AMoDEnv()
-    a = train_cql(env, scenario, jax.random.key(3), SMALL)
+    a, curve = learn_cql(env, scenario, jax.random.key(3), SMALL)
     b = train_cql(env, scenario, jax.random.key(3), SMALL)
     np.testing.assert_array_equal(a.q, b.q)
+    assert curve.shape == (SMALL.episodes // SMALL.batch,) and np.isfinite(np.asarray(curve)).all()
+    keys = jax.random.split(jax.random.key(0), 4)
+    assert float(non_ed_share(env, empty_table(scenario, SMALL), scenario, keys)) == 0.0  # untrained = ED
+    assert 0.0 < float(non_ed_share(env, a, scenario, keys)) <= 1.0
     assert float(jnp.sum(a.visits)) == SMALL.episodes * scenario.steps * a.q.shape[0]
     assert bool(jnp.any(a.q != 0))
     run = evaluate_policy(env, cql_policy(a), scenario, 4, 4, 0)
@@ -84,15 +89,3 @@ def test_registry_entry_trains_once_and_evaluates():
     for bad in ("cql:0", "cql:8:", "cql:8:x", "cql:x:1"):
         with pytest.raises(ValueError, match="training seed"):
             registry.check_name(bad)
-
-
-def test_learning_curve_and_the_share_of_decisions_that_differ_from_ed():
-    scenario = grid_city(2, 2, steps=5)
-    env = AMoDEnv()
-    config = CQLConfig(episodes=64, batch=8, min_visits=1)
-    table, curve = learn_cql(env, scenario, jax.random.key(3), config)
-    assert curve.shape == (8,) and np.isfinite(np.asarray(curve)).all()
-    keys = jax.random.split(jax.random.key(0), 4)
-    assert float(non_ed_share(env, empty_table(scenario, config), scenario, keys)) == 0.0  # untrained = ED
-    share = float(non_ed_share(env, table, scenario, keys))
-    assert 0.0 < share <= 1.0
