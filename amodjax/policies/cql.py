@@ -40,8 +40,9 @@ Status (``python experiments/cql_study.py``, NYC 4x4 stand-in, 20 held-out episo
 old settings (3,000 episodes, alpha 0.1, gamma 0.97) learned a greedy policy 27% below ED, the
 untrained table's policy.  The shared global reward is very noisy for one node's action, and the
 greedy choice over noisy estimates picks whichever happened to come out high.  More data and a
-smaller step are what helped (20,000 episodes, alpha 0.05, gamma 0.9: -2.0% vs ED, with 70% of
-the greedy node decisions away from ED's split, so a learned policy, not ED by default);
+smaller step are what helped (20,000 episodes, alpha 0.05, gamma 0.9: -2.9% ± 0.7 vs ED over 3
+training seeds, with ~80% of the greedy node decisions away from ED's split, so a learned
+policy, not ED by default; on Brooklyn it stays far below ED, RESULTS.md §4);
 a confidence margin on the greedy choice, a time phase in the state and a per-step reward
 baseline were tried and did not help.
 
