@@ -239,6 +239,31 @@ def integral_rebalancing(
 # --------------------------------------------------------------- simulator with decisions
 
 
+@dataclass(frozen=True)
+class EpisodeData:
+    """What the window LPs of one episode need, on the host: the episode's requests (2T, N, N),
+    the LP's weight of a served trip and the trip times (2T, N, N), the rebalancing times
+    (N, N), the cost per vehicle-step and the real regions (N,)."""
+
+    requests: np.ndarray
+    weight: np.ndarray
+    trip_time: np.ndarray
+    rebalancing_time: np.ndarray
+    cost_per_step: float
+    mask: np.ndarray
+
+    @classmethod
+    def of(cls, scenario: Scenario, reset_key: jax.Array, config: MPCConfig) -> EpisodeData:
+        host = to_numpy(scenario)
+        c = float(host["cost_per_step"])
+        price = host["price"].astype(np.float64)
+        trip_time = host["trip_time"].astype(np.int64)
+        return cls(requests=np.asarray(episode_requests(reset_key, scenario.demand_rate, scenario.poisson)),
+                   weight=price - c * trip_time if config.objective == "profit" else price, trip_time=trip_time,
+                   rebalancing_time=host["rebalancing_time"].astype(np.int64), cost_per_step=c,
+                   mask=host["node_mask"].astype(bool))
+
+
 def _apply_step(state, served, flow, requests, scenario, config):
     """Matching, rebalancing and arrivals of one step with given decisions; (state, info)."""
     state = apply_matching(state, served, requests, scenario, config)
@@ -263,15 +288,10 @@ def mpc_episode(
     (T, N, N) and ``rebalancing_flow`` (T, N, N) (the integral decisions applied).
     """
     reset_key, _ = split_episode_key(key, scenario.steps)  # rollout's split: the reset key is the demand key
-    host = to_numpy(scenario)
-    requests_all = np.asarray(episode_requests(reset_key, scenario.demand_rate, scenario.poisson))
+    data = EpisodeData.of(scenario, reset_key, config)
+    requests_all, weight, trip_time, reb_time = data.requests, data.weight, data.trip_time, data.rebalancing_time
+    c, mask = data.cost_per_step, data.mask
     requests_dev = jnp.asarray(requests_all, jnp.int32)
-    c = float(host["cost_per_step"])
-    price = host["price"].astype(np.float64)
-    trip_time = host["trip_time"].astype(np.int64)
-    weight = price - c * trip_time if config.objective == "profit" else price
-    reb_time = host["rebalancing_time"].astype(np.int64)
-    mask = host["node_mask"].astype(bool)
     delay = env_config.arrival_delay
     steps = scenario.steps
     state = initial_state(reset_key, scenario)
@@ -369,13 +389,9 @@ def mpc3_episode(
     :func:`amodjax.core.episode.record_kpis`' keys plus ``plan_objective`` and ``desired`` (T, N).
     """
     reset_key, step_keys = split_episode_key(key, scenario.steps)  # rollout's keys: the same demand and ties
-    host = to_numpy(scenario)
-    requests_all = np.asarray(episode_requests(reset_key, scenario.demand_rate, scenario.poisson))
-    c = float(host["cost_per_step"])
-    trip_time = host["trip_time"].astype(np.int64)
-    weight = host["price"].astype(np.float64) - c * trip_time if config.objective == "profit" else host["price"]
-    reb_time = host["rebalancing_time"].astype(np.int64)
-    mask = host["node_mask"].astype(bool)
+    data = EpisodeData.of(scenario, reset_key, config)
+    requests_all, weight, trip_time, reb_time = data.requests, data.weight, data.trip_time, data.rebalancing_time
+    c, mask = data.cost_per_step, data.mask
     steps, n = scenario.steps, scenario.num_regions
     _, state = _reset_jit(env_config, reset_key, scenario)
     infos, objectives, desired_all = [], np.zeros(steps), np.zeros((steps, n), np.int64)
