@@ -346,10 +346,10 @@ def run_episodes(episode, scenario: Scenario, keys: jax.Array, config: MPCConfig
 
     Episodes are independent, so with ``workers > 1`` they run in that many spawned processes,
     each a fresh interpreter (a forked JAX is not safe) that pays a few seconds of start-up and
-    compilation once; threads would share the GIL that the LP's construction holds (2 threads:
-    1.3x here).  The default, :func:`default_workers`, spawns only for at least
-    ``MIN_EPISODES_PER_WORKER`` episodes per worker, where the start-up pays.  The result is
-    the same, in the same order, for any number of workers: an episode depends on its key alone.
+    compilation once; threads would share the GIL that the LP's construction holds.  The default,
+    :func:`default_workers`, spawns only for at least ``MIN_EPISODES_PER_WORKER`` episodes per
+    worker, where the start-up pays.  The result is the same, in the same order, for any number of
+    workers: an episode depends on its key alone.
     """
     if workers is None:
         workers = min(default_workers(), len(keys) // MIN_EPISODES_PER_WORKER)
