@@ -25,8 +25,9 @@ so does the training reward) instead of a random per-region preference.  Why: ea
 its own output, so each region's logit takes its own noisy policy gradient (the GCN's
 shared per-node head averages them), and a region that drifts down to the concentration
 floor stays there (softplus is flat) and stops being served; from the default start
-(concentration ~1.7, samples far from ED, training reward ~25,000 on the NYC stand-in vs
-ED's ~44,000) the MLP left regions at the floor within ~1,000 updates (RESULTS.md, baselines).
+(concentration ~1.7, samples far from ED, training reward ~18,500 on the NYC stand-in vs
+ED's ~44,000) the MLP had a region at the floor by update ~330 and served less and less
+(``experiments/results/a2c/nyc4x4_mlp``; RESULTS.md §4).
 The GCN keeps the paper's initialisation.
 """
 
@@ -106,7 +107,7 @@ class _MLP(nn.Module):
         """x: (..., D) -> (..., sizes[-1])."""
         for i, size in enumerate(self.sizes):
             last = i == len(self.sizes) - 1
-            x = (_head(size, self.ed_start, f"dense{i}") if last else nn.Dense(size, name=f"dense{i}"))(x)
+            x = _head(size, self.ed_start and last, f"dense{i}")(x)
             if not last:
                 x = nn.relu(x)
         return x

@@ -42,7 +42,7 @@ HostRunner = Callable[[PolicyContext, str | None, jax.Array], dict[str, np.ndarr
 POLICIES: dict[str, PolicyFactory] = {}
 HOST_RUNNERS: dict[str, HostRunner] = {}
 ARGUMENTS: dict[str, str | None] = {}  # name -> what its ":ARG" is ("PATH", "H", ...), None = takes none
-INTEGER_ARGUMENTS = ("H", "EPISODES")  # argument names that must be positive integers
+INTEGER_ARGUMENTS = ("H",)  # argument names that must be positive integers
 SEEDED_ARGUMENTS = ("EPISODES[:SEED]",)  # a positive integer, optionally ":" and a training seed >= 0
 
 
