@@ -3,6 +3,11 @@
 ``fieldGxG`` (:mod:`amodjax.cities.field`) is one continuous city at granularity ``G``: the same
 demand, fleet and geography at every ``G``, for granularity studies.
 
+``NAME[REGIONS]`` is the sub-city of ``NAME`` on some of its regions (service-area and
+irregular-geography experiments): ``field8x8[18-21,26-29,34-37,42-45]`` is the inner 4x4 of the
+8x8 field city, with the induced sub-graph; ``NAME[REGIONS;knn=K]`` links each region to its
+``K`` nearest by travel time instead, and ``NAME[all;knn=K]`` keeps every region.
+
 :func:`load_scenario` builds any of them from one name; adding a city is a new entry in
 :data:`amodjax.cities.presets.PRESETS` (its parameters; the data file comes from the user) or a
 new generator in :mod:`amodjax.cities.synthetic` plus its name pattern here.
@@ -17,11 +22,13 @@ from pathlib import Path
 from amodjax.cities.field import field_city
 from amodjax.cities.presets import PRESETS, preset
 from amodjax.cities.synthetic import grid_city, star_to_complete
-from amodjax.core.scenario import Scenario, ScenarioError
+from amodjax.core.scenario import Scenario, ScenarioError, select_regions
 
 GRID = re.compile(r"^grid(\d+)x(\d+)$")
 STAR = re.compile(r"^star(\d+)$")
-FIELD = re.compile(r"^field(\d+)x(\d+)$")
+FIELD = re.compile(r"^(field|metro)(\d+)x(\d+)$")
+METRO_RESIDENTIAL = 0.35  # metroGxG: the field city with its homes near the centre (a dense core)
+SUBCITY = re.compile(r"^(?P<base>.+)\[(?P<spec>[^\[\]]*)\]$")
 DATA_DIR_ENV = "AMODJAX_DATA_DIR"
 
 
@@ -32,7 +39,31 @@ def default_data_dir() -> Path:
 
 def available_scenarios() -> list[str]:
     """Scenario names :func:`load_scenario` accepts: the synthetic patterns and the presets (a JSON path works too)."""
-    return ["gridNxM", "starN", "fieldGxG", *sorted(PRESETS)]
+    return ["gridNxM", "starN", "fieldGxG", "NAME[REGIONS;knn=K]", *sorted(PRESETS)]
+
+
+def parse_subcity(spec: str, name: str) -> tuple[list[int] | None, int | None]:
+    """``"18-21,26;knn=3"`` -> ``([18, 19, 20, 21, 26], 3)``; ``None`` for every region / the induced graph."""
+    regions, knn = None, None
+    for part in (p.strip() for p in spec.split(";")):
+        if part.startswith("knn="):
+            value = part.removeprefix("knn=")
+            if not value.isdigit() or int(value) < 1:
+                raise ScenarioError(f"'{name}': knn must be an integer >= 1, got '{value}'")
+            knn = int(value)
+        elif part == "all":
+            regions = None
+        elif part:
+            regions = []
+            for item in (i.strip() for i in part.split(",")):
+                lo, dash, hi = item.partition("-")
+                if not lo.isdigit() or (dash and not hi.isdigit()) or (dash and int(hi) < int(lo)):
+                    raise ScenarioError(f"'{name}': '{item}' is not a region id or an increasing range a-b "
+                                        "(write NAME[0,3,5-8] or NAME[all;knn=3])")
+                regions.extend(range(int(lo), int(hi if dash else lo) + 1))
+        else:
+            raise ScenarioError(f"'{name}': empty region selection (write NAME[0,3,5-8] or NAME[all;knn=3])")
+    return regions, knn
 
 
 def load_scenario(
@@ -40,12 +71,18 @@ def load_scenario(
     json_hr: int | None = None, json_tstep: int | None = None, beta: float | None = None,
     steps: int | None = None, city_seed: int = 0,
 ) -> Scenario:
-    """The scenario ``name``: ``gridNxM`` / ``starN`` (synthetic), a preset, or a reference-format JSON path.
+    """The scenario ``name``: ``gridNxM`` / ``starN`` / ``fieldGxG`` (synthetic), a preset, a reference-format
+    JSON path, or a sub-city ``NAME[REGIONS]`` / ``NAME[REGIONS;knn=K]`` of any of them.
 
     ``None`` knobs keep the city's defaults (a preset's calibrated values); ``data_dir`` (default
     :func:`default_data_dir`) holds the presets' files.  Raises :class:`ScenarioError` naming the
     problem for an unknown or malformed scenario.
     """
+    if (m := SUBCITY.match(name)) and not Path(name).exists():
+        regions, knn = parse_subcity(m["spec"], name)
+        base = load_scenario(m["base"], data_dir=data_dir, demand_ratio=demand_ratio, json_hr=json_hr,
+                             json_tstep=json_tstep, beta=beta, steps=steps, city_seed=city_seed)
+        return select_regions(base, range(base.num_regions) if regions is None else regions, name, knn)
     json_knobs = {"demand_ratio": demand_ratio, "json_hr": json_hr, "json_tstep": json_tstep}
     synthetic = GRID.match(name) or STAR.match(name) or FIELD.match(name)
     if synthetic:  # options that have no meaning for a synthetic city are refused, not ignored
@@ -59,10 +96,12 @@ def load_scenario(
         overrides = {k: v for k, v in (("steps", steps), ("beta", beta)) if v is not None}
         return grid_city(int(m[1]), int(m[2]), seed=city_seed, **overrides)
     if m := FIELD.match(name):
-        if m[1] != m[2]:
-            raise ScenarioError(f"'{name}': a field city is discretised on a square grid (fieldGxG, e.g. field8x8)")
+        if m[2] != m[3]:
+            raise ScenarioError(f"'{name}': a field city is discretised on a square grid ({m[1]}GxG, e.g. {m[1]}8x8)")
         overrides = {k: v for k, v in (("steps", steps), ("beta", beta)) if v is not None}
-        return field_city(int(m[1]), seed=city_seed, **overrides)
+        if m[1] == "metro":
+            overrides["residential"] = METRO_RESIDENTIAL
+        return field_city(int(m[2]), seed=city_seed, **overrides)
     if m := STAR.match(name):
         overrides = {"steps": steps} if steps is not None else {}
         return star_to_complete(int(m[1]), seed=city_seed, **overrides)

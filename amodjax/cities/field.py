@@ -8,8 +8,12 @@ samples (drawn once from ``seed``, the same for every granularity):
 * a base flow of ``base_rate`` requests per step: origins from all hotspots and a uniform
   background, destinations a random displacement of mean ``trip_km`` from the origin;
 * a morning commute of up to ``peak_rate`` requests per step (a Gaussian peak in time at
-  ``0.4 T``, width ``0.15 T``): origins in the residential hotspots near the corners,
-  destinations in the business hotspot at the centre.
+  ``0.4 T``, width ``0.15 T``): origins in the four residential hotspots (``residential`` from
+  the edges: near the corners by default), destinations in the business hotspot at the centre.
+
+``metroGxG`` is the same city with the homes at 0.35 from the edges: a dense core whose inner
+half (the inner 4x4 of 8x8) holds ~44% of the trips and ~67% of the fleet, and a sparse outer
+ring: the service-area expansion city (``experiments/service_area.py``).
 
 :func:`field_city` bins the samples on a ``g x g`` grid: the rate between regions ``i`` and
 ``j`` is each component's rate times the share of its samples that start in ``i`` and end in
@@ -39,7 +43,7 @@ from amodjax.core.scenario import (
 )
 
 SAMPLES = 200_000  # (origin, destination) samples per demand component
-RESIDENTIAL = np.array([[0.2, 0.2], [0.2, 0.8], [0.8, 0.2], [0.8, 0.8]])  # hotspot centres (unit square)
+RESIDENTIAL = 0.2  # the residential hotspots' distance from the square's edges (unit square)
 BUSINESS = np.array([[0.5, 0.5]])
 MEAN_INTRA_CELL = 0.5214  # mean distance between two uniform points of a unit square
 
@@ -56,16 +60,24 @@ def _hotspot_points(rng: np.random.Generator, centres: np.ndarray, spread: float
     return _reflect(centres[which] + rng.normal(0.0, spread, size=(n, 2)))
 
 
-def demand_samples(seed: int, trip_km: float, size_km: float, spread: float = 0.08, background: float = 0.3):
+def residential_centres(inset: float) -> np.ndarray:
+    """(4, 2) hotspot centres at ``inset`` from the edges of the unit square, one near each corner."""
+    lo, hi = inset, 1.0 - inset
+    return np.array([[lo, lo], [lo, hi], [hi, lo], [hi, hi]])
+
+
+def demand_samples(seed: int, trip_km: float, size_km: float, spread: float = 0.08, background: float = 0.3,
+                   residential: float = RESIDENTIAL):
     """The field's samples: ``{"base": (origins, destinations), "commute": (...)}``, each (SAMPLES, 2) in [0, 1]^2."""
     rng = np.random.default_rng(seed)
-    hot = _hotspot_points(rng, np.concatenate([RESIDENTIAL, BUSINESS]), spread, SAMPLES)
+    homes = residential_centres(residential)
+    hot = _hotspot_points(rng, np.concatenate([homes, BUSINESS]), spread, SAMPLES)
     uniform = rng.uniform(size=(SAMPLES, 2))
     base_o = np.where(rng.uniform(size=(SAMPLES, 1)) < background, uniform, hot)
     angle = rng.uniform(0, 2 * np.pi, SAMPLES)
     length = rng.exponential(trip_km / size_km, SAMPLES)
     base_d = _reflect(base_o + length[:, None] * np.stack([np.cos(angle), np.sin(angle)], -1))
-    commute_o = _hotspot_points(rng, RESIDENTIAL, spread, SAMPLES)
+    commute_o = _hotspot_points(rng, homes, spread, SAMPLES)
     commute_d = _hotspot_points(rng, BUSINESS, 1.5 * spread, SAMPLES)
     return {"base": (base_o, base_d), "commute": (commute_o, commute_d)}
 
@@ -107,6 +119,7 @@ def field_city(
     base_fare: float = 5.0,
     fare_per_km: float = 4.0,
     beta: float = 0.3,
+    residential: float = RESIDENTIAL,
     seed: int = 0,
 ) -> Scenario:
     """The field city discretised on a ``g x g`` grid (see the module docstring).
@@ -125,6 +138,8 @@ def field_city(
                         ("minutes_per_step", minutes_per_step)):
         if _require_float(name, value) <= 0:
             raise ScenarioError(f"{name} must be > 0, got {value!r}")
+    if not 0 <= _require_float("residential", residential) <= 0.5:
+        raise ScenarioError(f"residential must be in [0, 0.5] (an inset from the edges), got {residential!r}")
     if _require_float("detour", detour) < 1:
         raise ScenarioError(f"detour must be >= 1, got {detour!r}")
     base_rate, peak_rate = _require_float("base_rate", base_rate), _require_float("peak_rate", peak_rate)
@@ -133,7 +148,7 @@ def field_city(
     base_fare, fare_per_km = _require_float("base_fare", base_fare), _require_float("fare_per_km", fare_per_km)
     beta = _require_float("beta", beta)
 
-    samples = demand_samples(seed, trip_km, size_km)
+    samples = demand_samples(seed, trip_km, size_km, residential=residential)
     base, commute = (od_shares(*samples[k], g) for k in ("base", "commute"))
     horizon = 2 * steps
     peak = gaussian_peak(horizon, 0.4 * steps, 0.15 * steps)

@@ -30,9 +30,11 @@ SCENARIO_KNOBS = ("data_dir", "demand_ratio", "json_hr", "json_tstep", "beta", "
 def add_scenario_args(parser: argparse.ArgumentParser) -> None:
     g = parser.add_argument_group("scenario")
     g.add_argument("--scenario", default="grid4x4",
-                   help="built-in synthetic city gridNxM (default grid4x4) or starN (star-to-complete), "
-                        f"a preset ({', '.join(sorted(PRESETS))}) read from --data-dir, or a path to a "
-                        "reference-format JSON file")
+                   help="built-in synthetic city gridNxM (default grid4x4), starN (star-to-complete) or "
+                        f"fieldGxG (one demand field at granularity G), a preset ({', '.join(sorted(PRESETS))}) "
+                        "read from --data-dir, a path to a reference-format JSON file, or a sub-city of any "
+                        "of them: NAME[REGIONS] (e.g. field8x8[18-21,26-29,34-37,42-45], the inner 4x4) or "
+                        "NAME[REGIONS;knn=K] (graph: each region's K nearest by travel time)")
     g.add_argument("--data-dir", type=Path, default=default_data_dir(),
                    help=f"directory holding scenario_<city>.json files for presets (default ${DATA_DIR_ENV} "
                         "or ./data)")

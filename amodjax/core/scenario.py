@@ -139,6 +139,23 @@ def edges_adjacency(n: int, edges: Sequence[tuple[int, int]]) -> np.ndarray:
     return a
 
 
+def knn_adjacency(travel_time: np.ndarray, k: int) -> np.ndarray:
+    """Symmetric graph with self-loops linking each region to its ``k`` nearest by travel time.
+
+    Distance is the mean of both directions of ``travel_time`` (N, N), so it needs no map
+    coordinates (cities read from JSON have none); ties go to the lower region index.
+    """
+    t = np.asarray(travel_time, np.float64)
+    n = t.shape[0]
+    dist = (t + t.T) / 2
+    dist[np.diag_indices(n)] = np.inf
+    nearest = np.argsort(dist, axis=1, kind="stable")[:, :min(k, n - 1)]
+    a = np.eye(n, dtype=np.float32)
+    rows = np.repeat(np.arange(n), nearest.shape[1])
+    a[rows, nearest.ravel()] = a[nearest.ravel(), rows] = 1.0
+    return a
+
+
 def _rank_desc(weight: np.ndarray, tie_break: np.ndarray) -> np.ndarray:
     """Per (t, origin): destinations by descending ``weight``, ties by descending
     ``tie_break``, then by index.  (H, N, N) int32.
@@ -262,11 +279,13 @@ def _host_fields(s: Scenario) -> dict:
     )
 
 
-def select_regions(scenario: Scenario, regions: Sequence[int], source: str = "selection") -> Scenario:
+def select_regions(scenario: Scenario, regions: Sequence[int], source: str = "selection",
+                   knn: int | None = None) -> Scenario:
     """The sub-city on ``regions`` (any subset, in the given order; e.g. the inner 4x4 of 8x8).
 
-    Demand to or from other regions is dropped (as the reference's ``json_regions``); the
-    GCN graph is the induced sub-graph.
+    Demand to or from other regions is dropped (as the reference's ``json_regions``).  The GCN
+    graph is the induced sub-graph, or with ``knn`` the :func:`knn_adjacency` of the sub-city's
+    rebalancing times (for a disjoint selection, whose induced sub-graph has few edges).
     """
     idx = np.asarray(regions, np.int64)
     n = scenario.num_regions
@@ -277,13 +296,16 @@ def select_regions(scenario: Scenario, regions: Sequence[int], source: str = "se
         raise ScenarioError(f"{source}: unknown region {int(bad[0])} (the city has regions 0..{n - 1})")
     if np.unique(idx).size != idx.size:
         raise ScenarioError(f"{source}: duplicate region ids in {idx.tolist()}")
+    if knn is not None and (isinstance(knn, bool) or not isinstance(knn, int) or knn < 1):
+        raise ScenarioError(f"{source}: knn must be an integer >= 1, got {knn!r}")
     f = _host_fields(scenario)
     sub = np.ix_(idx, idx)
+    adjacency = f["adjacency"][sub] if knn is None else knn_adjacency(f["rebalancing_time"][sub], knn)
     return make_scenario(
         demand_rate=f["demand_rate"][:, idx][:, :, idx], price=f["price"][:, idx][:, :, idx],
         trip_time=f["trip_time"][:, idx][:, :, idx], rebalancing_time=f["rebalancing_time"][sub],
         initial_idle=f["initial_idle"][idx], cost_per_step=f["cost_per_step"], steps=f["steps"],
-        adjacency=f["adjacency"][sub], coords=f["coords"][idx], node_mask=f["node_mask"][idx],
+        adjacency=adjacency, coords=f["coords"][idx], node_mask=f["node_mask"][idx],
         source=source,
     )
 

@@ -67,3 +67,15 @@ def test_bad_options_give_clear_errors(args, message):
     proc = subprocess.run([sys.executable, str(ROOT / "evaluate.py"), *args], capture_output=True, text=True,
                           cwd=ROOT, timeout=120)
     assert proc.returncode == 2 and message in proc.stderr
+
+
+def test_a_sub_city_by_name_takes_the_knobs_and_all_regions_is_the_city(tmp_path):
+    whole = _run(tmp_path, "--policy", "ed", "--episodes", "3", "--batch", "3")
+    out = tmp_path / "sub.json"
+    rc = evaluate.main(["--scenario", "grid3x3[all]", "grid3x3[0,2,6,8;knn=1]", "--steps", "5", "--policy", "ed",
+                        "--episodes", "3", "--batch", "3", "--out", str(out)])
+    assert rc == 0
+    same, corners = json.loads(out.read_text())["results"]
+    assert same["steps"] == corners["steps"] == 5
+    np.testing.assert_array_equal(same["per_episode"]["reward"], whole["per_episode"]["reward"])
+    assert corners["scenario"] == "grid3x3[0,2,6,8;knn=1]" and corners["requests"]["mean"] < whole["requests"]["mean"]
