@@ -1,6 +1,10 @@
 """CQL (cascaded tabular Q-learning) settings compared: why the defaults are what they are.
 
-    python experiments/cql_study.py [--data-dir ../shared/data] [--scenario nyc4x4] [--only NAME ...]
+    python experiments/cql_study.py [--data-dir ../shared/data] [--scenario nyc_brooklyn] [--only NAME ...]
+
+The settings differ in the step reward each node learns from (``CQLConfig.credit``: the
+environment's global reward, the next step's, or each node's own regions' profit) and in which
+table is the result (the last, or the best of 20 validations on separate demand seeds).
 
 Trains each setting below with training seeds 0 .. K-1 (those of ``cql:EPISODES:SEED``) and
 evaluates each greedy policy on 20 held-out demand seeds (1,000,000+) paired with ED; reports the
@@ -27,11 +31,12 @@ from amodjax.policies.cql import TRAINING_SEED, CQLConfig, cql_policy, learn_cql
 from amodjax.policies.heuristics import equal_distribution
 
 ROOT = Path(__file__).resolve().parents[1]
-SETTINGS = {
-    "before (3k episodes, alpha 0.1, gamma 0.97)": CQLConfig(episodes=3000, alpha=0.1, gamma=0.97),
-    "20k episodes, alpha 0.1, gamma 0.9": CQLConfig(episodes=20_000, alpha=0.1, gamma=0.9),
-    "default (20k episodes, alpha 0.05, gamma 0.9)": CQLConfig(),
-    "20k episodes, alpha 0.02, gamma 0.9": CQLConfig(alpha=0.02),
+SETTINGS = {  # all with 20k episodes, alpha 0.05, gamma 0.9 (the defaults)
+    "global reward, last table (the previous default)": CQLConfig(credit="global", validations=0),
+    "next-step reward, last table": CQLConfig(credit="next", validations=0),
+    "local reward, last table": CQLConfig(credit="local", validations=0),
+    "global reward, best of 20 validations": CQLConfig(credit="global"),
+    "default (local reward, best of 20 validations)": CQLConfig(),
 }
 EVAL_EPISODES, EVAL_SEED = 20, 1_000_000
 
@@ -39,7 +44,7 @@ EVAL_EPISODES, EVAL_SEED = 20, 1_000_000
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--data-dir", type=Path, default=ROOT.parent / "shared" / "data")
-    p.add_argument("--scenario", default="nyc4x4")
+    p.add_argument("--scenario", default="nyc_brooklyn")
     p.add_argument("--seeds", type=int, default=3)
     p.add_argument("--only", nargs="*", choices=sorted(SETTINGS))
     args = p.parse_args()

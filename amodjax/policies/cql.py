@@ -17,10 +17,12 @@ Our reading / simplification of "Learning to operate a fleet of cars":
   the left child's share of the node's idle vehicles (0.5 when the node has none) and the
   left child's share of the node's expected revenue over the next ``revenue_steps`` steps
   (``scenario.expected_revenue[t + 1 : t + 1 + revenue_steps]``).  ``bins**2`` states a node.
-* **Learning (the cascade).**  All nodes act at once every step and all learn from the same
-  global step reward, centred by ED's mean step reward (one batch of training episodes) and
-  divided by a fixed scale (the mean expected revenue per step of the episode): one-step
-  Q-learning, ``Q_k(s, a) += alpha_eff (r' + gamma max_a' Q_k(s', a') - Q_k(s, a))`` (no
+* **Learning (the cascade).**  All nodes act at once every step; each learns from its own
+  step reward (``credit``, :func:`step_rewards`; default ``"local"``: the profit the action
+  caused in the node's own regions, the next step's matching there minus the cost of the
+  vehicles sent there), centred by ED's mean step reward of the same kind (one batch of
+  training episodes) and divided by a fixed scale (the node's regions' mean expected revenue
+  per step): one-step Q-learning, ``Q_k(s, a) += alpha_eff (r' + gamma max_a' Q_k(s', a') - Q_k(s, a))`` (no
   bootstrap at the last step; ``alpha_eff = max(alpha, 1 / visits)``, a sample average while a
   cell is young, so the zero initialisation does not bias it), epsilon-greedy exploration per
   node (epsilon decays linearly from
@@ -35,20 +37,26 @@ Our reading / simplification of "Learning to operate a fleet of cars":
 * **Greedy policy.**  ``argmax_a Q_k(s, a)`` over the cells updated at least ``min_visits``
   times; ties, and states with no such cell, go to the offset closest to 0, so an untrained
   table is exactly the ED policy.
+* **Model selection.**  ``validations`` times over the run the greedy policy plays
+  ``val_episodes`` validation episodes (demand seeds disjoint from training and evaluation, as
+  train.py's); the best validated table is the result, as A2C keeps its best validated
+  checkpoint.
 
-Status (``python experiments/cql_study.py``, NYC 4x4 stand-in, 20 held-out episodes vs ED): the
-old settings (3,000 episodes, alpha 0.1, gamma 0.97) learned a greedy policy 27% below ED, the
-untrained table's policy.  The shared global reward is very noisy for one node's action, and the
-greedy choice over noisy estimates picks whichever happened to come out high.  More data and a
-smaller step are what helped (20,000 episodes, alpha 0.05, gamma 0.9: -2.9% ± 0.7 vs ED over 3
-training seeds, with ~80% of the greedy node decisions away from ED's split, so a learned
-policy, not ED by default; on Brooklyn it stays far below ED, RESULTS.md §4);
-a confidence margin on the greedy choice, a time phase in the state and a per-step reward
-baseline were tried and did not help.
+Status (``python experiments/cql_study.py``; RESULTS.md §4).  With every node learning from the
+environment's global step reward the greedy policy was 27% below ED on the NYC 4x4 stand-in
+(3,000 episodes, alpha 0.1, gamma 0.97) and, after more episodes and a smaller step (20,000,
+0.05, 0.9), still 3% below on NYC and 25% below on Brooklyn, with a large spread over seeds.
+The global reward is very noisy for one node's action (it carries the matching of the step
+before the action, and the rest of the city), and the greedy choice over noisy estimates picks
+whichever happened to come out high; on Brooklyn some seeds' last tables were far worse than
+others.  Crediting each node with the profit it caused in its own regions, and keeping the best
+validated table, are what fixed it (the study's table).  A confidence margin on the greedy
+choice, a time phase in the state and a per-step reward baseline were tried earlier and did
+not help.
 
 Simplifications vs Fluri et al.: a binary coordinate bisection instead of their hand-made
-hierarchy, a two-feature state, offsets relative to ED instead of absolute fractions, and the
-batch-averaged TD update.
+hierarchy, a two-feature state, offsets relative to ED instead of absolute fractions, the
+batch-averaged TD update; the node-local reward and the validated model selection are ours.
 """
 
 from __future__ import annotations
@@ -61,13 +69,15 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from amodjax.core.env import AMoDEnv, EnvState
-from amodjax.core.episode import Policy, Transition, batch_rollout
+from amodjax.core.env import AMoDEnv, EnvState, matching_reward
+from amodjax.core.episode import Policy, Transition, batch_rollout, episode_keys
 from amodjax.core.scenario import Scenario
 from amodjax.policies.heuristics import equal_distribution
 from amodjax.policies.registry import PolicyContext, policy
 
 TRAINING_SEED = 2**31 - 7  # disjoint from the evaluation demand seeds (small integers)
+VALIDATION_SEED = 2_000_000  # train.py's validation demand seeds: disjoint from training and evaluation
+CREDITS = ("global", "next", "local")
 
 
 @dataclass(frozen=True)
@@ -84,9 +94,12 @@ class CQLConfig:
     revenue_steps: int = 3  # look-ahead of the expected-revenue share
     offsets: tuple[float, ...] = (-1.5, -0.75, 0.0, 0.75, 1.5)  # logit offsets from the ED split
     min_visits: int = 20  # the greedy choice only trusts cells updated at least this often
+    credit: str = "local"  # step reward a node learns from: "global", "next" or "local" (see step_rewards)
+    validations: int = 20  # greedy-policy validations over the run; the best validated table is kept (0: the last)
+    val_episodes: int = 16  # validation episodes (demand seeds VALIDATION_SEED + i, as train.py's)
 
     def __post_init__(self):
-        for name in ("episodes", "batch", "bins", "revenue_steps"):
+        for name in ("episodes", "batch", "bins", "revenue_steps", "val_episodes"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if not 0 < self.gamma <= 1:
@@ -97,6 +110,10 @@ class CQLConfig:
             raise ValueError("epsilon and epsilon_final must be in [0, 1]")
         if len(self.offsets) < 1:
             raise ValueError("offsets must not be empty")
+        if self.validations < 0:
+            raise ValueError(f"validations must be >= 0, got {self.validations}")
+        if self.credit not in CREDITS:
+            raise ValueError(f"credit must be one of {', '.join(CREDITS)}, got {self.credit!r}")
 
 
 @struct.dataclass
@@ -222,15 +239,52 @@ def cql_policy(table: CQLTable) -> Policy:
 
 # -- training ---------------------------------------------------------------------------------
 
-def reward_scale(scenario: Scenario) -> jax.Array:
-    """() mean expected revenue per step over the episode (floor 1): the fixed reward scale."""
-    per_step = scenario.expected_revenue[: scenario.steps].sum() / scenario.steps
-    return jnp.maximum(per_step, 1.0)
+def reward_scale(table: CQLTable, scenario: Scenario) -> jax.Array:
+    """(K,) mean expected revenue per step over the episode of each node's regions (floor 1): fixed reward scales."""
+    per_step = scenario.expected_revenue[: scenario.steps].sum(0) / scenario.steps
+    return jnp.maximum(table.members.astype(jnp.float32) @ per_step, 1.0)
 
 
-def ed_step_reward(env: AMoDEnv, scenario: Scenario, key: jax.Array, batch: int) -> jax.Array:
-    """() mean step reward of ED over ``batch`` episodes: the baseline subtracted from every reward."""
-    return batch_rollout(env, equal_distribution, jax.random.split(key, batch), scenario)["reward"].mean()
+def unit_profit(scenario: Scenario) -> jax.Array:
+    """(H, N) expected profit of one served request from each origin: demand-weighted price minus trip cost."""
+    rate = scenario.demand_rate
+    profit = (rate * (scenario.price - scenario.cost_per_step * scenario.trip_time)).sum(-1)
+    return profit / jnp.maximum(rate.sum(-1), 1e-9)
+
+
+def step_rewards(env: AMoDEnv, table: CQLTable, scenario: Scenario, credit: str) -> Callable[[Transition], jax.Array]:
+    """``tr -> (K,)`` the reward each node learns from at a transition.
+
+    * ``"global"``: the environment's step reward (every node the same): step t's matching, which
+      happened before the action, minus the action's rebalancing cost;
+    * ``"next"``: the reward the action caused: step t + 1's matching (0 after the last step)
+      minus the rebalancing cost.  The same return up to step 0's matching, which no action changes;
+    * ``"local"``: ``"next"`` restricted to each node's regions: requests served from them at
+      t + 1 (times the origin's expected profit per request) minus the cost of the vehicles sent
+      into them, so a node below the root is not credited with the noise of the rest of the city.
+    """
+    members = table.members.astype(jnp.float32)
+    profit = unit_profit(scenario)
+    last = scenario.steps - 1
+
+    def reward(tr: Transition) -> jax.Array:
+        if credit == "global":
+            return jnp.broadcast_to(tr.reward, members.shape[:1])
+        after = tr.state.t < last
+        if credit == "next":
+            return jnp.broadcast_to(jnp.where(after, matching_reward(tr.next_state, env.config), 0.0)
+                                    - tr.info["rebalancing_cost"], members.shape[:1])
+        matched = jnp.where(after, tr.next_state.served * profit[jnp.minimum(tr.state.t + 1, profit.shape[0] - 1)], 0.0)
+        moved = scenario.cost_per_step * (tr.flow * scenario.rebalancing_time).sum(0)  # (N,) by destination
+        return members @ (matched - moved)
+
+    return reward
+
+
+def ed_step_reward(env: AMoDEnv, scenario: Scenario, key: jax.Array, batch: int,
+                   reward: Callable[[Transition], jax.Array]) -> jax.Array:
+    """(K,) mean step ``reward`` of ED over ``batch`` episodes: the baseline subtracted from every reward."""
+    return batch_rollout(env, equal_distribution, jax.random.split(key, batch), scenario, reward).mean((0, 1))
 
 
 def explore(key: jax.Array, greedy: jax.Array, epsilon: jax.Array, num_actions: int) -> jax.Array:
@@ -289,42 +343,58 @@ def learn_cql(env: AMoDEnv, scenario: Scenario, key: jax.Array,
     """
     table = empty_table(scenario, config)
     n_batches = -(-config.episodes // config.batch)
-    scale = reward_scale(scenario)
+    reward_of = step_rewards(env, table, scenario, config.credit)
+    scale = reward_scale(table, scenario) if config.credit == "local" else reward_scale(table, scenario)[:1]
     baseline_key, key = jax.random.split(key)
-    baseline = ed_step_reward(env, scenario, baseline_key, config.batch)
+    baseline = ed_step_reward(env, scenario, baseline_key, config.batch, reward_of)
     last = scenario.steps - 1
 
-    def batch_step(tables, inputs):
-        batch_key, epsilon = inputs
-        q, visits = tables
+    n_val = min(config.validations, n_batches)
+    val_every = n_batches // n_val if n_val else n_batches + 1  # batches between validations
+    val_keys = episode_keys(VALIDATION_SEED, config.val_episodes)
+
+    def validate(q, visits):
+        greedy = cql_policy(table.replace(q=q, visits=visits))
+        return batch_rollout(env, greedy, val_keys, scenario)["reward"].sum(-1).mean()
+
+    def batch_step(carry, inputs):
+        (q, visits), best = carry
+        i, batch_key, epsilon = inputs
         frozen = table.replace(q=q, visits=visits)
         act, node_actions = behaviour_policy(frozen, epsilon)
 
         def record(tr: Transition):
             return (node_states(table, tr.state, scenario), node_actions(tr.policy_key, tr.state, scenario),
-                    tr.reward, node_states(table, tr.next_state, scenario), tr.state.t)
+                    reward_of(tr), node_states(table, tr.next_state, scenario), tr.state.t, tr.reward)
 
-        episode_keys = jax.random.split(batch_key, config.batch)
-        # (B, T, K) states, actions, next states; (B, T) rewards and steps -> step-major for the updates
-        recorded = batch_rollout(env, act, episode_keys, scenario, record)
+        keys = jax.random.split(batch_key, config.batch)
+        # (B, T, K) states, actions, rewards, next states; (B, T) steps, env rewards -> step-major for the updates
+        recorded = batch_rollout(env, act, keys, scenario, record)
         recorded = jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), recorded)
 
         def learn(tables, step):
             q, visits = tables
-            states, actions, reward, next_states, t = step
+            states, actions, reward, next_states, t, _ = step
             known = jnp.where(visits > 0, q, 0.0)[None]
             best_next = jnp.take_along_axis(known, next_states[:, :, None, None], axis=2)[:, :, 0].max(-1)  # (B, K)
             bootstrap = jnp.where(t >= last, 0.0, config.gamma)[:, None]
-            targets = ((reward - baseline) / scale)[:, None] + bootstrap * best_next
+            targets = (reward - baseline) / scale + bootstrap * best_next
             return td_update(q, visits, states, actions, targets, config.alpha), None
 
-        return jax.lax.scan(learn, (q, visits), recorded)[0], recorded[2].sum(0).mean()
+        tables = jax.lax.scan(learn, (q, visits), recorded)[0]
+        due = (i + 1) % val_every == 0
+        score = jax.lax.cond(due, lambda: validate(*tables), lambda: -jnp.inf)
+        better = score > best[0]
+        best = jax.tree.map(lambda new, old: jnp.where(better, new, old), (score, tables), best)
+        return (tables, best), (recorded[5].sum(0).mean(), score)
 
     progress = jnp.arange(n_batches) / max(n_batches - 1, 1)
     epsilons = config.epsilon + (config.epsilon_final - config.epsilon) * progress
     batch_keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.arange(n_batches))
-    run = jax.jit(lambda tables: jax.lax.scan(batch_step, tables, (batch_keys, epsilons)))
-    (q, visits), curve = run((table.q, table.visits))
+    run = jax.jit(lambda tables: jax.lax.scan(batch_step, (tables, (-jnp.inf, tables)),
+                                              (jnp.arange(n_batches), batch_keys, epsilons)))
+    (last_tables, (_, best_tables)), (curve, scores) = run((table.q, table.visits))
+    q, visits = best_tables if n_val else last_tables
     return table.replace(q=q, visits=visits), curve
 
 

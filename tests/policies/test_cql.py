@@ -2,17 +2,21 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from amodjax.cities.synthetic import grid_city
-from amodjax.core.env import AMoDEnv
+from amodjax.core.env import AMoDEnv, matching_reward
+from amodjax.core.episode import batch_rollout, episode_keys
 from amodjax.core.scenario import pad
 from amodjax.eval.evaluation import evaluate_policy
 from amodjax.policies import equal_distribution, registry
 from amodjax.policies.cql import (
+    VALIDATION_SEED,
     CQLConfig,
     bisection_tree,
     cql_policy,
@@ -20,10 +24,11 @@ from amodjax.policies.cql import (
     leaf_distribution,
     learn_cql,
     non_ed_share,
+    step_rewards,
     train_cql,
 )
 
-SMALL = CQLConfig(episodes=16, batch=4, min_visits=1, epsilon=0.5)  # explores: non-ED cells get visits
+SMALL = CQLConfig(episodes=16, batch=4, min_visits=1, epsilon=0.5, validations=0)  # explores: non-ED cells visited
 
 
 def test_hierarchy_covers_each_real_region_once():
@@ -89,3 +94,52 @@ def test_registry_entry_trains_once_and_evaluates():
     for bad in ("cql:0", "cql:8:", "cql:8:x", "cql:x:1"):
         with pytest.raises(ValueError, match="training seed"):
             registry.check_name(bad)
+
+
+def test_next_step_credit_sums_to_the_episode_reward_less_the_first_matching():
+    """``"next"`` credits step t with step t + 1's matching: over an episode, the return less step 0's matching."""
+    scenario = grid_city(2, 2, steps=6)
+    env = AMoDEnv()
+    table = empty_table(scenario, SMALL)
+    keys = jax.random.split(jax.random.key(4), 3)
+    rewards = {c: batch_rollout(env, equal_distribution, keys, scenario, step_rewards(env, table, scenario, c))
+               for c in ("global", "next")}
+    first_matching = batch_rollout(env, equal_distribution, keys, scenario,
+                                   lambda tr: matching_reward(tr.state, env.config))[:, 0]
+    np.testing.assert_allclose(rewards["next"][..., 0].sum(1), rewards["global"][..., 0].sum(1) - first_matching,
+                               rtol=1e-5)
+    assert (rewards["next"] == rewards["next"][..., :1]).all()  # every node the same
+
+
+def test_local_credit_adds_up_over_the_hierarchy():
+    """A node's local reward is the sum of its two halves' (2x2 city: root = both 2-region children)."""
+    scenario = grid_city(2, 2, steps=6)
+    env = AMoDEnv()
+    table = empty_table(scenario, SMALL)
+    assert table.members.sum(1).tolist() == [4, 2, 2]
+    local = batch_rollout(env, equal_distribution, jax.random.split(jax.random.key(5), 3), scenario,
+                          step_rewards(env, table, scenario, "local"))
+    np.testing.assert_allclose(local[..., 0], local[..., 1] + local[..., 2], rtol=1e-5, atol=1e-4)
+    assert np.abs(np.asarray(local[..., 1] - local[..., 2])).max() > 0  # the halves differ: not one shared reward
+
+
+def test_the_best_validated_table_is_kept():
+    """Validating after every batch keeps a table at least as good on the validation episodes as the last one."""
+    scenario = grid_city(2, 2, steps=5)
+    env = AMoDEnv()
+    last = train_cql(env, scenario, jax.random.key(3), SMALL)
+    best = train_cql(env, scenario, jax.random.key(3), dataclasses.replace(SMALL, validations=SMALL.episodes))
+    val_keys = episode_keys(VALIDATION_SEED, SMALL.val_episodes)
+
+    def score(table):
+        return float(batch_rollout(env, cql_policy(table), val_keys, scenario)["reward"].sum(-1).mean())
+
+    assert score(best) >= score(last)
+    assert float(jnp.sum(best.visits)) <= float(jnp.sum(last.visits))  # an earlier (or the last) table
+
+
+def test_bad_cql_settings_are_refused():
+    with pytest.raises(ValueError, match="credit must be one of global, next, local"):
+        CQLConfig(credit="shared")
+    with pytest.raises(ValueError, match="validations must be >= 0"):
+        CQLConfig(validations=-1)
