@@ -8,7 +8,8 @@ linking each region to its 3 nearest by travel time (``knn=3``; the induced grid
 leave the district an island).  Demand to or from the rest of the city is dropped.
 
 For each node-feature choice A2C-GNN is trained on it with seeds 0 .. K-1 (``train.py --seeds K``,
-the default settings), and the policy trained by ``experiments/service_area.py`` on the inner 4x4
+the default settings with the ``pd`` solver, as the service-area runs, so that they evaluate in one
+environment), and the policy trained by ``experiments/service_area.py`` on the inner 4x4
 of the same city is run on it unchanged ("pre-trained", when that run exists).  All run on 50
 held-out demand seeds (train.py's final-evaluation seeds) paired with ED, no rebalancing,
 MPC-standard and ``mpc3`` (the MPC-tri-level lower bound: a valid policy with perfect foresight).

@@ -41,7 +41,8 @@ def train_on(cities: list[str], out: Path, args) -> Path:
     if not args.report_only:
         rc = train.main(["--scenario", *cities, "--data-dir", str(args.data_dir), "--features", args.features,
                          "--episodes", str(args.episodes), "--batch", str(args.batch if len(cities) > 1 else 2),
-                         "--seeds", str(args.seeds), "--out", str(out), "--overwrite", "--no-progress"])
+                         "--seeds", str(args.seeds), "--out", str(out), "--overwrite", "--no-progress",
+                         "--eval-episodes", "10"])  # train.py's own final check; the table's evaluation is below
         if rc != 0:
             raise SystemExit(f"training on {' '.join(cities)} failed with exit code {rc}")
     return out

@@ -7,7 +7,8 @@ The city is ``metro8x8`` (:mod:`amodjax.cities.field` with the homes near the ce
 core, whose inner 4x4 regions (``metro8x8[18-21,26-29,34-37,42-45]``, the induced sub-city: trips
 to or from the outer ring dropped) hold ~44% of the demand and ~67% of the fleet, and a sparse
 outer ring that the expansion adds.  For each node-feature choice, A2C-GNN is trained with seeds
-0 .. K-1 (``train.py --seeds K``, the default settings):
+0 .. K-1 (``train.py --seeds K``, the default settings but the exact ``pd`` solver, much faster than
+``ssp`` at 64 regions; everything here, baselines included, runs with it):
 
 * on the inner 4x4 alone (``--episodes`` per seed): applied to the 8x8 with no fine-tuning
   ("A2C-GNN-0Shot");
@@ -40,12 +41,13 @@ CITY = "metro8x8"
 INNER = "metro8x8[18-21,26-29,34-37,42-45]"  # rows 2-5, columns 2-5 of the 8x8
 ABOVE_ED_PCT = 10.0  # issue 9: 0-shot within 3% of the 8x8-trained policy, both >= 10% above ED
 METRICS = ("reward", "served_demand", "rebalancing_cost")
+SOLVER = "pd"  # exact, and ~2.5x faster than the default ssp at 64 regions (RESULTS.md §1b)
 
 
 def train_run(city: str, out: Path, features: str, episodes: int, args) -> Path:
     """A2C-GNN on ``city`` with seeds 0 .. args.seeds - 1 into ``out`` (``--report-only``: the run already there)."""
     if not args.report_only:
-        rc = train.main(["--scenario", city, "--features", features, "--episodes", str(episodes),
+        rc = train.main(["--scenario", city, "--solver", SOLVER, "--features", features, "--episodes", str(episodes),
                          "--seeds", str(args.seeds), "--out", str(out), "--overwrite", "--no-progress"])
         if rc != 0:
             raise SystemExit(f"training on {city} ({features}) failed with exit code {rc}")
@@ -54,7 +56,7 @@ def train_run(city: str, out: Path, features: str, episodes: int, args) -> Path:
 
 def sweep(city: str, policies: list[str], out: Path) -> dict[str, dict[str, float]]:
     """Mean reward, served demand and rebalancing cost on ``city`` of each policy (one paired sweep)."""
-    rc = evaluate.main(["--scenario", city, "--policy", *policies, "--episodes", str(EVAL_EPISODES),
+    rc = evaluate.main(["--scenario", city, "--solver", SOLVER, "--policy", *policies, "--episodes", str(EVAL_EPISODES),
                         "--batch", str(EVAL_EPISODES), "--seed", str(EVAL_SEED), "--out", str(out)])
     if rc != 0:
         raise SystemExit(f"evaluating on {city} failed with exit code {rc}")

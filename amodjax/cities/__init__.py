@@ -39,7 +39,7 @@ def default_data_dir() -> Path:
 
 def available_scenarios() -> list[str]:
     """Scenario names :func:`load_scenario` accepts: the synthetic patterns and the presets (a JSON path works too)."""
-    return ["gridNxM", "starN", "fieldGxG", "NAME[REGIONS;knn=K]", *sorted(PRESETS)]
+    return ["gridNxM", "starN", "fieldGxG", "metroGxG", "NAME[REGIONS;knn=K]", *sorted(PRESETS)]
 
 
 def parse_subcity(spec: str, name: str) -> tuple[list[int] | None, int | None]:
@@ -124,5 +124,5 @@ def load_scenario(
                                 "(--json-hr) are required")
         return load_city(path, demand_ratio, json_hr, 3 if json_tstep is None else json_tstep,
                          0.5 if beta is None else beta, 20 if steps is None else steps)
-    raise ScenarioError(f"unknown scenario '{name}': not gridNxM, starN, fieldGxG, a preset "
-                        f"({', '.join(sorted(PRESETS))}) or an existing JSON file")
+    raise ScenarioError(f"unknown scenario '{name}': not gridNxM, starN, fieldGxG, metroGxG, a preset "
+                        f"({', '.join(sorted(PRESETS))}), an existing JSON file or a sub-city NAME[REGIONS]")
