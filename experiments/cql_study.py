@@ -2,6 +2,9 @@
 
     python experiments/cql_study.py [--data-dir ../shared/data] [--scenario nyc_brooklyn] [--only NAME ...]
 
+(``experiments/results/cql_study_nyc4x4.md`` is ``--scenario nyc4x4 --only`` the first four
+settings, the step size and horizon study; ``cql_study_nyc_brooklyn.md`` the last five.)
+
 The settings differ in the step reward each node learns from (``CQLConfig.credit``: the
 environment's global reward, the next step's, or each node's own regions' profit) and in which
 table is the result (the last, or the best of 20 validations on separate demand seeds).
@@ -31,8 +34,12 @@ from amodjax.policies.cql import TRAINING_SEED, CQLConfig, cql_policy, learn_cql
 from amodjax.policies.heuristics import equal_distribution
 
 ROOT = Path(__file__).resolve().parents[1]
-SETTINGS = {  # all with 20k episodes, alpha 0.05, gamma 0.9 (the defaults)
-    "global reward, last table (the previous default)": CQLConfig(credit="global", validations=0),
+OLD = dict(credit="global", validations=0)  # how every node learned before: the environment's reward, the last table
+SETTINGS = {  # 20k episodes, alpha 0.05, gamma 0.9 (the defaults) unless named
+    "before (3k episodes, alpha 0.1, gamma 0.97)": CQLConfig(episodes=3000, alpha=0.1, gamma=0.97, **OLD),
+    "20k episodes, alpha 0.1, gamma 0.9": CQLConfig(alpha=0.1, **OLD),
+    "20k episodes, alpha 0.02, gamma 0.9": CQLConfig(alpha=0.02, **OLD),
+    "global reward, last table (the previous default)": CQLConfig(**OLD),
     "next-step reward, last table": CQLConfig(credit="next", validations=0),
     "local reward, last table": CQLConfig(credit="local", validations=0),
     "global reward, best of 20 validations": CQLConfig(credit="global"),
