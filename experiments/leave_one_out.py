@@ -1,7 +1,7 @@
 """Leave-one-out over the ten real cities: one GCN policy trained on nine, run on the tenth it never saw.
 
     python experiments/leave_one_out.py [--data-dir ../shared/data] [--seeds 3] [--episodes 8000]
-                                        [--batch 3] [--features scale-free] [--report-only]
+                                        [--batch 4] [--features scale-free] [--report-only]
 
 The ten real cities are the calibrated presets with public data (``CITIES``; the NYC 4x4
 stand-in is left out, being a reconstruction).  For each city C, A2C-GNN is trained on the other
@@ -53,7 +53,7 @@ def main() -> None:
     p.add_argument("--data-dir", type=Path, default=ROOT.parent / "shared" / "data")
     p.add_argument("--seeds", type=int, default=3)
     p.add_argument("--episodes", type=int, default=8_000, help="training episodes per seed (each run)")
-    p.add_argument("--batch", type=int, default=3, help="episodes per update of the nine-city runs")
+    p.add_argument("--batch", type=int, default=4, help="episodes per update, nine-city runs (divides --episodes)")
     p.add_argument("--features", default="scale-free", choices=["paper", "scale-free"])
     p.add_argument("--cities", nargs="+", default=list(CITIES), help="the cities (default: the ten)")
     p.add_argument("--runs", type=Path, default=ROOT / "runs" / "leave_one_out")
