@@ -71,8 +71,8 @@ def load_scenario(
     json_hr: int | None = None, json_tstep: int | None = None, beta: float | None = None,
     steps: int | None = None, city_seed: int = 0,
 ) -> Scenario:
-    """The scenario ``name``: ``gridNxM`` / ``starN`` / ``fieldGxG`` (synthetic), a preset, a reference-format
-    JSON path, or a sub-city ``NAME[REGIONS]`` / ``NAME[REGIONS;knn=K]`` of any of them.
+    """The scenario ``name``: ``gridNxM`` / ``starN`` / ``fieldGxG`` / ``metroGxG`` (synthetic), a preset, a
+    reference-format JSON path, or a sub-city ``NAME[REGIONS]`` / ``NAME[REGIONS;knn=K]`` of any of them.
 
     ``None`` knobs keep the city's defaults (a preset's calibrated values); ``data_dir`` (default
     :func:`default_data_dir`) holds the presets' files.  Raises :class:`ScenarioError` naming the
