@@ -21,16 +21,14 @@ seeds.  Training runs go to ``runs/irregular/``.
 from __future__ import annotations
 
 import argparse
-import json
 import time
 from pathlib import Path
 
 import numpy as np
-from service_area import ROOT, sweep, train_run
+from service_area import ROOT, sweep, train_run, write_results
 from zero_shot import gain as pct
 from zero_shot import spread
 
-RESULTS = ROOT / "experiments" / "results"
 CITY = "metro8x8[18-21,26-29,34-37,54-55,62-63;knn=3]"
 
 
@@ -82,18 +80,9 @@ def main() -> None:
             text += [f"(No pre-trained row: {pretrained} has no {args.seeds} seeds; run experiments/service_area.py "
                      "first.)", ""]
         doc["features"][f] = {"runs": runs}
-    runtime = time.perf_counter() - t0
-    header = [f"Irregular geography (paper Table IV): 16 regions of metro8x8 in two disjoint pieces, k-nearest-"
-              f"neighbour graph (`{CITY}`); 50 held-out demand seeds, paired.", ""]
-    footer = [f"Runtime {runtime / 60:.1f} min ({train_s / 60:.1f} min training) on the 2-core CPU machine "
-              "(`python experiments/irregular.py`).", ""]
-    out = "\n".join(header + text + footer)
-    print("\n" + out)
-    RESULTS.mkdir(parents=True, exist_ok=True)
-    (RESULTS / "irregular.md").write_text(out)
-    doc.update(args={k: str(v) for k, v in vars(args).items()}, runtime_s=runtime, train_s=train_s)
-    (RESULTS / "irregular.json").write_text(json.dumps(doc, indent=2))
-
+    write_results("irregular", "Irregular geography (paper Table IV): 16 regions of metro8x8 in two disjoint "
+                  f"pieces, k-nearest-neighbour graph (`{CITY}`); 50 held-out demand seeds, paired.", text, doc,
+                  args, t0, train_s)
 
 if __name__ == "__main__":
     main()

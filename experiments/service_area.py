@@ -63,6 +63,20 @@ def sweep(city: str, policies: list[str], out: Path) -> dict[str, dict[str, floa
     return {r["policy"]: {m: r[m]["mean"] for m in METRICS} for r in json.loads(out.read_text())["results"]}
 
 
+def write_results(name: str, header: str, text: list[str], doc: dict, args, t0: float, train_s: float,
+                  results: Path = RESULTS) -> None:
+    """Print and write ``results/<name>.md`` (header, text, runtime) and ``<name>.json`` (``doc``, args, times)."""
+    runtime = time.perf_counter() - t0
+    footer = (f"Runtime {runtime / 60:.1f} min ({train_s / 60:.1f} min training) on the 2-core CPU machine "
+              f"(`python experiments/{name}.py`).")
+    out = "\n".join([header, "", *text, footer, ""])
+    print("\n" + out)
+    results.mkdir(parents=True, exist_ok=True)
+    (results / f"{name}.md").write_text(out)
+    doc = {**doc, "args": {k: str(v) for k, v in vars(args).items()}, "runtime_s": runtime, "train_s": train_s}
+    (results / f"{name}.json").write_text(json.dumps(doc, indent=2))
+
+
 def report(features: str, baselines: dict, runs: dict[str, list[dict]], seeds: int, args) -> tuple[list[str], dict]:
     """The paper-style table and the per-seed comparison for one feature choice."""
     mpc, ed = baselines["mpc"]["reward"], baselines["ed"]["reward"]
@@ -118,19 +132,9 @@ def main() -> None:
         lines, summary = report(f, baselines, runs, args.seeds, args)
         text += lines
         doc["features"][f] = {"runs": runs, **summary}
-    runtime = time.perf_counter() - t0
-    header = [f"Service-area expansion on {CITY} (paper Table III): A2C-GNN trained on the inner 4x4 "
-              f"(`{INNER}`) and run on the 8x8 with no fine-tuning, vs trained on the 8x8; {EVAL_EPISODES} held-out "
-              "demand seeds, paired.", ""]
-    footer = [f"Runtime {runtime / 60:.1f} min ({train_s / 60:.1f} min training) on the 2-core CPU machine "
-              "(`python experiments/service_area.py`).", ""]
-    out = "\n".join(header + text + footer)
-    print("\n" + out)
-    RESULTS.mkdir(parents=True, exist_ok=True)
-    (RESULTS / "service_area.md").write_text(out)
-    doc.update(args={k: str(v) for k, v in vars(args).items()}, runtime_s=runtime, train_s=train_s)
-    (RESULTS / "service_area.json").write_text(json.dumps(doc, indent=2))
-
+    write_results("service_area", f"Service-area expansion on {CITY} (paper Table III): A2C-GNN trained on the "
+                  f"inner 4x4 (`{INNER}`) and run on the 8x8 with no fine-tuning, vs trained on the 8x8; "
+                  f"{EVAL_EPISODES} held-out demand seeds, paired.", text, doc, args, t0, train_s)
 
 if __name__ == "__main__":
     main()

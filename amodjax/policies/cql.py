@@ -344,7 +344,8 @@ def learn_cql(env: AMoDEnv, scenario: Scenario, key: jax.Array,
     table = empty_table(scenario, config)
     n_batches = -(-config.episodes // config.batch)
     reward_of = step_rewards(env, table, scenario, config.credit)
-    scale = reward_scale(table, scenario) if config.credit == "local" else reward_scale(table, scenario)[:1]
+    scale = reward_scale(table, scenario)  # (K,): a node's own regions for local credit, else the root's (the city)
+    scale = scale if config.credit == "local" else scale[:1]
     baseline_key, key = jax.random.split(key)
     baseline = ed_step_reward(env, scenario, baseline_key, config.batch, reward_of)
     last = scenario.steps - 1
