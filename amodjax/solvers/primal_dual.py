@@ -33,6 +33,7 @@ complementary slackness.
 
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
 import jax
@@ -87,21 +88,15 @@ def _shortest_tree(rc, has_flow, spare, real):
 
 
 def _sibling_prefix(parent, amount):
-    """For each node, the total ``amount`` (>= 0) of its earlier siblings (same ``parent``, lower index)."""
+    """For each node, the total ``amount`` of its earlier siblings (same ``parent``, lower index).
+
+    One masked (N, N) row sum.  (Cheaper than a cumulative sum, which XLA CPU lowers to an
+    O(N^3) reduce-window, ~2 ms at N = 400, or a sort-based segmented scan, ~0.2 ms.)
+    """
     n = parent.shape[0]
-    if n <= 64:  # a dense (N, N) one-hot cumulative sum: cheapest for small N under vmap
-        onehot = (parent[:, None] == jnp.arange(n)[None, :]) * amount[:, None]  # (node, parent)
-        before = jnp.cumsum(onehot, axis=0) - onehot
-        return jnp.take_along_axis(before, jnp.maximum(parent, 0)[:, None], axis=1)[:, 0]
-    # Sorted by (parent, index), a segmented exclusive cumulative sum: O(N log N) (the dense
-    # cumulative sum costs ~0.6 ms at N = 400 on XLA CPU).
-    order = jnp.lexsort((jnp.arange(n), parent))
-    sorted_amount = amount[order]
-    before = jnp.cumsum(sorted_amount) - sorted_amount
-    sorted_parent = parent[order]
-    start = jnp.concatenate([jnp.ones(1, bool), sorted_parent[1:] != sorted_parent[:-1]])
-    segment_base = jax.lax.cummax(jnp.where(start, before, 0))  # ``before`` is non-decreasing
-    return jnp.zeros_like(amount).at[order].set(before - segment_base)
+    earlier = jnp.arange(n)[None, :] < jnp.arange(n)[:, None]
+    sibling = earlier & (parent[:, None] == parent[None, :])
+    return jnp.where(sibling, amount[None, :], 0).sum(1)
 
 
 def _tree_grants(spare, own, cap_row, row_parent, col_parent):
@@ -162,17 +157,22 @@ def _tree_flow(x, spare, own, pred_row, pred_col, reached_col):
 def _direct_fill(x, spare, want, arcs, rounds):
     """Greedy flow on admissible direct arcs ``arcs`` (N, N) from rows' ``spare`` to columns' ``want``.
 
-    Each round every column claims from its admissible rows in index order up to its want,
-    and every row grants its claims in column order up to its spare; a few rounds settle most
-    of a level, the tree flow takes the rest.  Returns (x, spare, want left).
+    Each round every row with spare vehicles offers them all to its first admissible column
+    that still wants some, and each column takes its offers in row order up to its want (a
+    segmented prefix sum, no (N, N) cumulative sum); a few rounds settle most of a level, the
+    tree flow takes the rest.  Returns (x, spare, want left).
     """
+    n = spare.shape[0]
+    idx = jnp.arange(n, dtype=jnp.int32)
     for _ in range(rounds):
-        offer = jnp.where(arcs, spare[:, None], 0)
-        claim = jnp.clip(want[None, :] - (jnp.cumsum(offer, 0) - offer), 0, offer)
-        give = jnp.clip(spare[:, None] - (jnp.cumsum(claim, 1) - claim), 0, claim)
-        x = x + give
-        spare = spare - give.sum(1)
-        want = want - give.sum(0)
+        ok = arcs & (want > 0)[None, :] & (spare > 0)[:, None]
+        col = jnp.where(ok, idx[None, :], n).min(1)  # (N,) each row's first admissible column; n = none
+        offer = jnp.where(col < n, spare, 0)
+        col = jnp.minimum(col, n - 1)
+        give = jnp.clip(want[col] - _sibling_prefix(jnp.where(offer > 0, col, -1), offer), 0, offer)
+        x = x.at[idx, col].add(give)
+        spare = spare - give
+        want = want.at[col].add(-give)
     return x, spare, want
 
 
@@ -214,9 +214,41 @@ def primal_dual(idle, desired, cost, mask, max_phases: int, direct_rounds: int =
     return PrimalDualResult(flow, -p, q, k, jnp.any(deficit > 0))
 
 
+# From this many regions a vmapped batch is solved one instance after another (``lax.map``):
+# under ``vmap`` every instance would run as many phases and Bellman-Ford rounds as the
+# slowest one of the batch, ~2x the work at N = 64 (measured: ``benchmarks/RESULTS.md``).
+SEQUENTIAL_FROM = 48
+
+
+def _solve_one(idle, desired, cost, mask, max_phases, repair_rounds):
+    result = primal_dual(idle, desired, cost, mask, max_phases)
+    # ``repair`` only completes a flow whose phase budget ran out (an exact flow is left as is).
+    return jax.lax.cond(result.exhausted, lambda f: repair(f, idle, desired, cost, mask, None, repair_rounds),
+                        lambda f: f, result.flow)
+
+
+@functools.cache
+def _one_at_a_time(max_phases: int, repair_rounds: int):
+    """``_solve_one`` that a ``vmap`` runs as a sequential ``lax.map`` over the batch."""
+
+    @jax.custom_batching.custom_vmap
+    def solve_one(idle, desired, cost, mask):
+        return _solve_one(idle, desired, cost, mask, max_phases, repair_rounds)
+
+    @solve_one.def_vmap
+    def _batched(axis_size, in_batched, *args):
+        args = tuple(a if batched else jnp.broadcast_to(a, (axis_size, *a.shape))
+                     for a, batched in zip(args, in_batched, strict=True))
+        return jax.lax.map(lambda one: solve_one(*one), args), True
+
+    return solve_one
+
+
 @register("pd")
 def solve(idle, desired, cost, mask, key, solver: RebalancingSolver):
     """Exact integral flow (N, N) for sanitised inputs; ``key`` is unused (deterministic)."""
-    budget = 4 * idle.shape[0] if solver.iterations is None else solver.iterations
-    result = primal_dual(idle, desired, cost, mask, budget)
-    return repair(result.flow, idle, desired, cost, mask, None, solver.repair_rounds)
+    n = idle.shape[0]
+    budget = 4 * n if solver.iterations is None else solver.iterations
+    if n >= SEQUENTIAL_FROM:
+        return _one_at_a_time(budget, solver.repair_rounds)(idle, desired, cost, mask)
+    return _solve_one(idle, desired, cost, mask, budget, solver.repair_rounds)

@@ -68,3 +68,27 @@ def test_deterministic_and_independent_of_the_batch():
     apart = [_solve(idle[b : b + 1], desired[b : b + 1], t[b : b + 1], mask[b : b + 1]) for b in range(idle.shape[0])]
     np.testing.assert_array_equal(np.asarray(together.flow), np.concatenate([np.asarray(a.flow) for a in apart]))
     np.testing.assert_array_equal(np.asarray(together.flow), np.asarray(_solve(idle, desired, t, mask).flow))
+
+
+def test_large_batches_are_solved_one_at_a_time_with_the_same_flows():
+    """From ``SEQUENTIAL_FROM`` regions a vmapped ``pd`` runs a ``lax.map``: nested vmaps, unbatched
+    arguments and single calls all give the same certified flows."""
+    from amodjax.solvers import RebalancingSolver, rebalance
+    from amodjax.solvers.primal_dual import SEQUENTIAL_FROM
+
+    n = SEQUENTIAL_FROM
+    rng = np.random.default_rng(3)
+    inst = [random_instance(rng, n, k % 2 == 1, (1, 8)) for k in range(4)]
+    idle, desired, t = (jnp.asarray(np.stack(a)) for a in zip(*inst, strict=True))
+    solver = RebalancingSolver("pd")
+    one = lambda i, d, tt: rebalance(i, d, tt, None, None, solver)  # noqa: E731
+    flat = jax.jit(jax.vmap(one))(idle, desired, t)
+    nested = jax.jit(jax.vmap(jax.vmap(one)))(*(a.reshape(2, 2, *a.shape[1:]) for a in (idle, desired, t)))
+    shared_times = jax.jit(jax.vmap(one, in_axes=(0, 0, None)))(idle, desired, t[0])
+    np.testing.assert_array_equal(np.asarray(nested).reshape(flat.shape), np.asarray(flat))
+    mask = jnp.ones(idle.shape, bool)
+    for b in range(4):
+        np.testing.assert_array_equal(np.asarray(one(idle[b], desired[b], t[b])), np.asarray(flat[b]))
+        np.testing.assert_array_equal(np.asarray(one(idle[b], desired[b], t[0])), np.asarray(shared_times[b]))
+    duals = _solve(idle, desired, t, mask)
+    assert bool(_certify(flat, idle, desired, t, mask, duals.u, duals.v)["optimal"].all())
