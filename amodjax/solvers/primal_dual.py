@@ -9,22 +9,25 @@ potentials).  Then each *phase*:
 
 1. shortest residual distances from every row with spare vehicles, in reduced costs
    ``c_ij + p_i - q_j >= 0`` (dense Bellman-Ford; backward arcs, where ``x_ij > 0``, have
-   reduced cost 0), with a shortest-path tree;
+   reduced cost 0), with a shortest-path tree, up to the nearest column with a deficit;
 2. the potentials rise by ``min(distance, D)`` (``D``: the nearest distance of a column with
    a deficit; the primal-dual update: every residual arc keeps a reduced cost >= 0, the tree's
-   and the nearest columns' direct arcs from spare rows become 0);
-3. flow moves on those zero-cost arcs only: first a greedy fill of the direct arcs (many rows
-   per column), then along the tree: every nearest column asks for what it still lacks,
-   requests are summed up the tree (capped by backward-arc flows and the roots' spare
-   vehicles) and grants are passed down in index order, a maximum flow *within the tree*. So
-   one phase serves many columns at once, not one path per Bellman-Ford as ``ssp`` does.
+   arcs and the direct arcs from rows on the level to the nearest columns become 0);
+3. flow moves on those zero-cost arcs only: first a greedy fill of the direct arcs from
+   spare rows (many rows per column), then along the tree: every row on the level offers its
+   tree path's bottleneck to a nearest column it reaches directly, each such column takes the
+   offers in row order and asks for the rest along its own tree path; requests are summed up
+   the tree (capped by backward-arc flows and the roots' spare vehicles) and grants are
+   passed down in index order, a maximum flow *within the tree*.  So one phase serves many
+   columns, and a column through many rows, not one path per Bellman-Ford as ``ssp`` does.
 
 Each phase moves at least one vehicle and saturates a source, a deficit or a backward arc;
 with integer travel times the nearest distance takes few distinct values (measured phases:
 ``benchmarks/RESULTS.md``).  The loop ends when every deficit is met (or on the ``iterations``
 budget of phases, default ``4 N``, after which :func:`~amodjax.solvers.common.repair`
 completes the flow and the certificate below fails).  Integral without rounding,
-deterministic, vmappable (``while_loop``).
+deterministic, vmappable (``while_loop``; from ``SEQUENTIAL_FROM`` regions a vmapped batch is
+solved one instance at a time, see :func:`solve`).
 
 The final potentials are LP duals: ``u = -p`` (rows), ``v = q`` (columns); with them
 :func:`amodjax.solvers.certificate.certify` proves the flow optimal per instance by
@@ -54,13 +57,16 @@ class PrimalDualResult(NamedTuple):
     exhausted: jax.Array
 
 
-def _shortest_tree(rc, has_flow, spare, real):
+def _shortest_tree(rc, has_flow, spare, real, sink):
     """Distances and a shortest-path tree in the residual graph (reduced costs ``rc`` >= 0).
 
     Rows with spare vehicles are the roots (distance 0).  Forward arcs row i -> column j cost
     ``rc_ij``; backward arcs column j -> row i (where ``has_flow``) cost 0.  Predecessors
-    change only on a strict improvement, so they form a tree.  Returns (d_row, d_col, pred_row
-    (column or -1 at a root / unreached), pred_col (row)).
+    change only on a strict improvement, so they form a tree.  Only distances up to the nearest
+    ``sink`` column (one with a deficit) are needed (a phase raises potentials by at most that),
+    so labels beyond the best one found so far are not relaxed: fewer rounds.  Returns (d_row,
+    d_col, pred_row (column or -1 at a root / unreached), pred_col (row)); a distance beyond
+    the nearest sink's is only an upper bound, or INF.
     """
     n = spare.shape[0]
     d_row = jnp.where((spare > 0) & real, 0.0, INF)
@@ -73,12 +79,13 @@ def _shortest_tree(rc, has_flow, spare, real):
         d_row, d_col, pred_row, pred_col, _ = carry
         cand = d_row[:, None] + rc  # (row, col)
         best, arg = min_and_first_argmin(cand, 0)
-        better_c = best < d_col
+        bound = jnp.min(jnp.where(sink, jnp.minimum(best, d_col), INF))  # nearest sink so far
+        better_c = (best < d_col) & (best <= bound)
         d_col = jnp.where(better_c, best, d_col)
         pred_col = jnp.where(better_c, arg, pred_col)
         cand = back + d_col[None, :]  # (row, col): reach row i from column j
         best, arg = min_and_first_argmin(cand, 1)
-        better_r = best < d_row
+        better_r = (best < d_row) & (best <= bound)
         d_row = jnp.where(better_r, best, d_row)
         pred_row = jnp.where(better_r, arg, pred_row)
         return d_row, d_col, pred_row, pred_col, jnp.any(better_c) | jnp.any(better_r)
@@ -99,59 +106,94 @@ def _sibling_prefix(parent, amount):
     return jnp.where(sibling, amount[None, :], 0).sum(1)
 
 
-def _tree_grants(spare, own, cap_row, row_parent, col_parent):
-    """Maximum flow within a shortest-path tree from its roots to the requesting columns.
+def _children_sum(parent, amount):
+    """(N,) per node, the total ``amount`` of the nodes whose ``parent`` it is (-1: none)."""
+    return jnp.zeros_like(amount).at[jnp.maximum(parent, 0)].add(jnp.where(parent >= 0, amount, 0))
+
+
+def _tree_grants(own_row, own_col, cap_row, row_parent, col_parent):
+    """Maximum flow within a shortest-path tree from its roots to the requesting nodes.
 
     ``row_parent`` (N,): the column whose backward arc reaches each row (-1 at a root or an
     unreached row); ``col_parent`` (N,): the row whose forward arc reaches each column (-1:
-    unreached); ``cap_row``: a root's spare vehicles, else its backward arc's flow; ``own``:
-    each column's request.  Up: a column's total is its own request plus its child rows'
-    capped totals, a row's is its child columns' totals, capped.  Down: each node serves its
-    own request first, then its children in index order.  Returns (grant_row, grant_col,
-    served): what each row passes on (at a root: sends), what each column receives, and what
-    each column keeps.
+    unreached); ``cap_row``: a root's spare vehicles, else its backward arc's flow; ``own_row``,
+    ``own_col``: each node's own request (a row's: vehicles for a sink it sends to directly).
+    Up: a node's total is its own request plus its children's totals, capped at a row.  Down:
+    each node serves its own request first, then its children in index order.  Returns
+    (grant_row, grant_col, kept_row, kept_col): what each row receives (at a root: sends),
+    what each column receives, and what each node keeps for its own request.
     """
-    n = spare.shape[0]
+    n = own_row.shape[0]
     root = row_parent < 0
-    dtype = spare.dtype
+    dtype = own_row.dtype
 
     def up(carry):
         tot_col, _, _ = carry
-        req_row = jnp.zeros(n, dtype).at[jnp.maximum(col_parent, 0)].add(jnp.where(col_parent >= 0, tot_col, 0))
+        req_row = own_row + _children_sum(col_parent, tot_col)
         up_row = jnp.minimum(req_row, cap_row)
-        new_col = own + jnp.zeros(n, dtype).at[jnp.maximum(row_parent, 0)].add(jnp.where(row_parent >= 0, up_row, 0))
+        new_col = own_col + _children_sum(row_parent, up_row)
         return new_col, up_row, jnp.any(new_col != tot_col)
 
-    tot_col, up_row, _ = jax.lax.while_loop(lambda c: c[2], up, (own, jnp.zeros(n, dtype), jnp.bool_(True)))
+    init = (own_col, jnp.minimum(own_row, cap_row), jnp.bool_(True))
+    tot_col, up_row, _ = jax.lax.while_loop(lambda c: c[2], up, init)
     col_prefix = _sibling_prefix(col_parent, tot_col)  # among the columns of one row
     row_prefix = _sibling_prefix(row_parent, up_row)  # among the rows of one column
 
     def down(carry):
         grant_row, _, _ = carry
-        g = grant_row[jnp.maximum(col_parent, 0)]
-        grant_col = jnp.where(col_parent >= 0, jnp.clip(g - col_prefix, 0, tot_col), 0)
-        left = grant_col - jnp.minimum(own, grant_col)  # after the column's own deficit
-        from_col = jnp.clip(left[jnp.maximum(row_parent, 0)] - row_prefix, 0, up_row)
+        left_row = grant_row - jnp.minimum(own_row, grant_row)  # after the row's own request
+        from_row = left_row[jnp.maximum(col_parent, 0)] - col_prefix
+        grant_col = jnp.where(col_parent >= 0, jnp.clip(from_row, 0, tot_col), 0)
+        left_col = grant_col - jnp.minimum(own_col, grant_col)  # after the column's own deficit
+        from_col = jnp.clip(left_col[jnp.maximum(row_parent, 0)] - row_prefix, 0, up_row)
         new_row = jnp.where(root, up_row, jnp.where(row_parent >= 0, from_col, 0))
         return new_row, grant_col, jnp.any(new_row != grant_row)
 
     init = (jnp.where(root, up_row, 0), jnp.zeros(n, dtype), jnp.bool_(True))
     grant_row, grant_col, _ = jax.lax.while_loop(lambda c: c[2], down, init)
-    return grant_row, grant_col, jnp.minimum(own, grant_col)
+    return grant_row, grant_col, jnp.minimum(own_row, grant_row), jnp.minimum(own_col, grant_col)
 
 
-def _tree_flow(x, spare, own, pred_row, pred_col, reached_col):
-    """:func:`_tree_grants` on the dense plan ``x`` (N, N); returns the new (x, spare, served)."""
+def _path_capacity(cap_row, row_parent, col_parent):
+    """The bottleneck of ``cap_row`` on the tree path from the root to each row."""
+
+    def down(carry):
+        cap, _ = carry
+        above = cap[jnp.maximum(col_parent[jnp.maximum(row_parent, 0)], 0)]  # the row above the parent column
+        new = jnp.where(row_parent >= 0, jnp.minimum(cap_row, above), cap_row)
+        return new, jnp.any(new != cap)
+
+    return jax.lax.while_loop(lambda c: c[1], down, (cap_row, jnp.bool_(True)))[0]
+
+
+def _tree_flow(x, spare, want, admissible, on_level, pred_row, pred_col, reached_col):
+    """Flow along the shortest-path tree to the sinks' ``want`` (N,), on the dense plan ``x`` (N, N).
+
+    Every row on the level (``on_level``: its tree path is admissible) offers its path's
+    bottleneck to its first sink with an admissible arc (``admissible`` (N, N)), the sink takes
+    the offers in row order up to its want; what the offers leave, each sink asks along its own
+    tree path.  So a sink is fed through many rows in one phase, not one path.  Returns the
+    new (x, spare, want).
+    """
     n = spare.shape[0]
-    idx = jnp.arange(n)
+    idx = jnp.arange(n, dtype=jnp.int32)
     root = pred_row < 0
     cap_row = jnp.where(root, spare, x[idx, jnp.maximum(pred_row, 0)])
     col_parent = jnp.where(reached_col, pred_col, -1)
     row_parent = jnp.where(root, -1, pred_row)
-    grant_row, grant_col, served = _tree_grants(spare, own, cap_row, row_parent, col_parent)
+    offer = jnp.where(on_level, _path_capacity(cap_row, row_parent, col_parent), 0)
+    ok = admissible & (want > 0)[None, :] & (offer > 0)[:, None] & (idx[None, :] != row_parent[:, None])
+    sink = jnp.where(ok, idx[None, :], n).min(1)  # each row's first admissible sink; n = none
+    offer = jnp.where(sink < n, offer, 0)
+    sink = jnp.minimum(sink, n - 1)
+    claim = jnp.clip(want[sink] - _sibling_prefix(jnp.where(offer > 0, sink, -1), offer), 0, offer)
+    claimed = jnp.zeros(n, want.dtype).at[sink].add(claim)
+    grant_row, grant_col, sent, served = _tree_grants(claim, want - claimed, cap_row, row_parent, col_parent)
+    x = x.at[idx, sink].add(sent)  # rows' direct arcs to their sinks
     x = x.at[jnp.maximum(col_parent, 0), idx].add(jnp.where(col_parent >= 0, grant_col, 0))  # forward arcs
     x = x.at[idx, jnp.maximum(row_parent, 0)].add(-jnp.where(row_parent >= 0, grant_row, 0))  # backward arcs
-    return x, spare - jnp.where(root, grant_row, 0), served
+    want = want - served - jnp.zeros(n, want.dtype).at[sink].add(sent)
+    return x, spare - jnp.where(root, grant_row, 0), want
 
 
 def _direct_fill(x, spare, want, arcs, rounds):
@@ -193,19 +235,20 @@ def primal_dual(idle, desired, cost, mask, max_phases: int, direct_rounds: int =
     def phase(c):
         k, x, spare, deficit, p, q, _ = c
         rc = cost + p[:, None] - q[None, :]
-        d_row, d_col, pred_row, pred_col = _shortest_tree(rc, x > 0, spare, mask)
+        d_row, d_col, pred_row, pred_col = _shortest_tree(rc, x > 0, spare, mask, deficit > 0)
         nearest = jnp.min(jnp.where(deficit > 0, d_col, INF))
         found = nearest < INF  # always, for sanitised inputs (sum(desired) <= sum(idle))
         sink = (deficit > 0) & (d_col <= nearest) & found
         level = jnp.where(found, nearest, 0.0)
         p = p + jnp.minimum(d_row, level)
         q = q + jnp.minimum(d_col, level)
-        # Direct arcs spare row -> nearest sink are now admissible (reduced cost 0): fill them
-        # greedily, many rows per sink, then route what is left along the tree.
-        direct = (cost + p[:, None] - q[None, :] <= 0.0) & (spare > 0)[:, None] & sink[None, :]
-        x, spare, left = _direct_fill(x, spare, jnp.where(sink, deficit, 0), direct, direct_rounds)
-        x, spare, served = _tree_flow(x, spare, left, pred_row, pred_col, d_col < INF)
-        new_deficit = deficit - (jnp.where(sink, deficit, 0) - left) - served
+        # Arcs to the nearest sinks from rows on the level are now admissible (reduced cost 0):
+        # fill those from spare rows greedily, then route what is left along the tree.
+        admissible = (cost + p[:, None] - q[None, :] <= 0.0) & sink[None, :]
+        want = jnp.where(sink, deficit, 0)
+        x, spare, want = _direct_fill(x, spare, want, admissible & (spare > 0)[:, None], direct_rounds)
+        x, spare, want = _tree_flow(x, spare, want, admissible, d_row <= level, pred_row, pred_col, d_col < INF)
+        new_deficit = jnp.where(sink, want, deficit)
         return k + 1, x, spare, new_deficit, p, q, jnp.any(new_deficit != deficit)
 
     init = (jnp.int32(0), x, idle - stay, desired - stay, p, q, jnp.bool_(True))
