@@ -30,7 +30,7 @@ __version__ = "0.1.0"
 ENV_OPTIONS = ("matching_objective", "clip_matching_reward", "arrival_delay", "lookahead", "feature_scale")
 
 
-def make(name: str = "grid4x4", *, solver: str | RebalancingSolver = "ssp", **options) -> tuple[AMoDEnv, Scenario]:
+def make(name: str = "grid4x4", *, solver: str | RebalancingSolver = "auto", **options) -> tuple[AMoDEnv, Scenario]:
     """``(env, scenario)`` for a synthetic city (``gridNxM``, ``starN``), a preset or a JSON file.
 
     ``options`` are the scenario's knobs (``data_dir``, ``demand_ratio``, ``json_hr``,

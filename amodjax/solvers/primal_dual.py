@@ -260,7 +260,7 @@ def primal_dual(idle, desired, cost, mask, max_phases: int, direct_rounds: int =
 # From this many regions a vmapped batch is solved one instance after another (``lax.map``):
 # under ``vmap`` every instance would run as many phases and Bellman-Ford rounds as the
 # slowest one of the batch, ~2x the work at N = 64 (measured: ``benchmarks/RESULTS.md``).
-SEQUENTIAL_FROM = 48
+SEQUENTIAL_FROM = 32
 
 
 def _solve_one(idle, desired, cost, mask, max_phases, repair_rounds):

@@ -12,7 +12,7 @@ times that violate the triangle inequality are handled exactly.
 
 A backend is one module with a function ``solve(idle, desired, cost, mask, key, solver) ->
 flow (N, N) int32`` on sanitised inputs, registered with ``@register("name")``; the
-package imports the built-ins (``ssp``, ``admm``, ``boxosqp``, ``highs``).
+package imports the built-ins (``auto``, ``ssp``, ``pd``, ``admm``, ``boxosqp``, ``highs``).
 """
 
 from __future__ import annotations
@@ -47,9 +47,11 @@ def available() -> list[str]:
 class RebalancingSolver:
     """Static solver configuration (hashable, safe as a ``jit`` static argument).
 
-    backend:    a registered backend: ``"ssp"`` (default, exact) | ``"admm"`` | ``"boxosqp"`` | ``"highs"``.
+    backend:    a registered backend: ``"auto"`` (default: ``ssp`` below 32 regions, ``pd`` from
+                there on) | ``"ssp"`` | ``"pd"`` (exact, certified) | ``"admm"`` | ``"boxosqp"``
+                | ``"highs"``.
     iterations: fixed budget; ``None`` = backend default (ssp: ``N + N // 2`` augmentations,
-                admm: 1000 ADMM iterations, boxosqp: 4000 maximum iterations).
+                pd: ``4 N`` phases, admm: 1000 ADMM iterations, boxosqp: 4000 maximum iterations).
     rounds:     ssp only: Bellman-Ford rounds per augmentation (= longest augmenting path
                 in forward arcs that is found exactly); ``None`` = 5 for ``N <= 32``, else
                 ``ceil(log2 N) + 4``.
@@ -60,7 +62,7 @@ class RebalancingSolver:
     tol:        boxosqp only: its stopping tolerance.
     """
 
-    backend: str = "ssp"
+    backend: str = "auto"
     iterations: int | None = None
     rounds: int | None = None
     rho: float = 0.1
@@ -83,7 +85,7 @@ def rebalance(idle, desired, travel_time, mask=None, key=None, solver: Rebalanci
       mask:        (N,) bool, False = padded region (no flow to or from it); None = all.
       key:         PRNG key for the tie-break of the first-order backends (ssp/highs
                    ignore it; ssp is deterministic).
-      solver:      a :class:`RebalancingSolver` (static); ``None`` = the default (``ssp``).
+      solver:      a :class:`RebalancingSolver` (static); ``None`` = the default (``auto``).
     Returns:
       (N, N) int32 flow ``y_ij``, zero diagonal, feasible: ``y >= 0``, row sums ``<= idle``,
       ``idle - out + in >= desired`` for the sanitised inputs (see :mod:`amodjax.solvers.common`).

@@ -15,7 +15,8 @@ from amodjax.solvers import RebalancingSolver, flow_cost, rebalance, repair, san
 from amodjax.solvers.exact import rebalancing_lp
 
 FAST = {
-    "ssp": RebalancingSolver(),
+    "auto": RebalancingSolver(),
+    "ssp": RebalancingSolver("ssp"),
     "pd": RebalancingSolver("pd"),
     "admm": RebalancingSolver("admm", iterations=300),
     "boxosqp": RebalancingSolver("boxosqp", iterations=200),
@@ -122,7 +123,7 @@ def test_every_backend_feasible(solvers, backend):
     flow = solvers[backend](idle, desired, t, mask, keys)
     for b in range(idle.shape[0]):
         check_feasible(flow[b], idle[b], desired[b], mask[b])
-        if backend in ("ssp", "pd", "highs"):  # exact backends: also optimal
+        if backend in ("auto", "ssp", "pd", "highs"):  # exact backends: also optimal
             opt = exact_on_real(idle[b], desired[b], t[b], mask[b])
             assert float(flow_cost(flow[b], t[b])) == pytest.approx(opt)
 
@@ -190,6 +191,19 @@ def test_default_is_deterministic_and_jittable():
     c = run_default(idle, desired, t, 1)  # ssp ignores the key
     np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     np.testing.assert_array_equal(np.asarray(a), np.asarray(c))
+
+
+@pytest.mark.parametrize("n", [16, 32])
+def test_the_default_is_ssp_on_small_cities_and_pd_from_32_regions(n):
+    from amodjax.solvers.primal_dual import SEQUENTIAL_FROM
+
+    expected = "ssp" if n < SEQUENTIAL_FROM else "pd"
+    rng = np.random.default_rng(n)
+    idle, desired, t = batch([random_instance(rng, n, True, (1, 30)) for _ in range(6)])
+    keys = jax.random.split(jax.random.PRNGKey(0), idle.shape[0])
+    chosen = RebalancingSolver(expected)
+    direct = jax.jit(jax.vmap(lambda i, d, tt, k: rebalance(i, d, tt, None, k, chosen)))(idle, desired, t, keys)
+    np.testing.assert_array_equal(np.asarray(run_default(idle, desired, t)), np.asarray(direct))
 
 
 def relative_gaps(flow, travel_time, optimum):
