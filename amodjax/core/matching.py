@@ -3,7 +3,7 @@
 max sum_ij x_ij w_ij  s.t.  0 <= x_ij <= d_ij,  sum_j x_ij <= m_i.
 
 The constraints separate by origin: each origin is a unit-weight fractional knapsack, solved
-exactly by filling destinations in descending weight (a cumulative sum and a clip).  The
+exactly by filling destinations in descending weight (a running sum and a clip).  The
 order is precomputed per (step, origin) when the scenario is built (``Scenario.price_rank``,
 ``Scenario.profit_rank``), because sorting inside a step is slow on XLA's CPU backend.
 """
@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+
+from amodjax.core.sums import count_cumsum
 
 
 def match(idle: jax.Array, requests: jax.Array, weight: jax.Array, rank: jax.Array) -> jax.Array:
@@ -27,6 +29,6 @@ def match(idle: jax.Array, requests: jax.Array, weight: jax.Array, rank: jax.Arr
     rows = jnp.arange(idle.shape[0])[:, None]
     wanted = jnp.where(weight > 0, requests, 0)
     ordered = jnp.take_along_axis(wanted, rank, axis=1)
-    before = jnp.cumsum(ordered, axis=1) - ordered  # requests ahead in the queue of origin i
+    before = count_cumsum(ordered, axis=1) - ordered  # requests ahead in the queue of origin i
     served_ordered = jnp.clip(idle[:, None] - before, 0, ordered)
     return jnp.zeros_like(requests).at[rows, rank].set(served_ordered)

@@ -1,4 +1,7 @@
-"""Float sums whose result does not depend on how many episodes are batched together.
+"""Sums that are fast and reproducible on XLA's CPU backend.
+
+Float sums whose result does not depend on how many episodes are batched together
+(:func:`ordered_sum`), and a fast exact running sum of counts (:func:`count_cumsum`).
 
 XLA's CPU reductions vectorise differently for different batch shapes, so ``x.sum()`` of the
 same episode's numbers can differ in the last bit between ``vmap`` over 1 and over 32
@@ -45,3 +48,29 @@ def ordered_mean(x: jax.Array, axis: int | Sequence[int] | None = None) -> jax.A
     for a in axes:
         count *= x.shape[a]
     return ordered_sum(x, axis) / count
+
+
+_BLOCK = 16  # entries per block of count_cumsum's two-level scan
+
+
+def count_cumsum(counts: jax.Array, axis: int = -1) -> jax.Array:
+    """``jnp.cumsum(counts, axis)`` for integer counts (vehicles, requests), as two small matmuls.
+
+    XLA's CPU backend lowers ``cumsum`` to a reduce-window that costs O(N) per entry (a (400,
+    400) cumsum: ~2 ms); here a running sum inside blocks of 16 entries and one across the
+    blocks' totals, each a float32 matmul with a triangular 0/1 matrix (~5x faster at N = 400,
+    ~6x at N = 16).  Exact while every partial sum stays below 2**24 (16.7 million) in
+    magnitude, far above any fleet or demand count here; returns ``counts``' dtype.
+    """
+    counts = jnp.asarray(counts)
+    x = jnp.moveaxis(counts, axis, -1).astype(jnp.float32)
+    n = x.shape[-1]
+    if n <= _BLOCK:
+        out = x @ jnp.triu(jnp.ones((n, n), jnp.float32))
+    else:
+        blocks = -(-n // _BLOCK)
+        padded = jnp.pad(x, [(0, 0)] * (x.ndim - 1) + [(0, blocks * _BLOCK - n)])
+        inner = padded.reshape(*x.shape[:-1], blocks, _BLOCK) @ jnp.triu(jnp.ones((_BLOCK, _BLOCK), jnp.float32))
+        before = inner[..., -1] @ jnp.triu(jnp.ones((blocks, blocks), jnp.float32), 1)  # earlier blocks' totals
+        out = (inner + before[..., None]).reshape(*x.shape[:-1], blocks * _BLOCK)[..., :n]
+    return jnp.moveaxis(out.astype(counts.dtype), -1, axis)

@@ -12,6 +12,8 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from amodjax.core.sums import count_cumsum
+
 INF = float("inf")
 
 
@@ -78,7 +80,7 @@ def flow_cost(flow, travel_time):
 
 
 def _exclusive_cumsum(a, axis):
-    return jnp.cumsum(a, axis=axis) - a
+    return count_cumsum(a, axis) - a
 
 
 def _northwest_corner(supply, demand):

@@ -42,7 +42,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from amodjax.solvers.common import INF, min_and_first_argmin, repair
+from amodjax.solvers.common import INF, repair
 from amodjax.solvers.registry import RebalancingSolver, register
 
 
@@ -57,41 +57,57 @@ class PrimalDualResult(NamedTuple):
     exhausted: jax.Array
 
 
+def _first_tight(tight):
+    """(N,) per column of ``tight`` (N, N), the first row where it holds; -1 where none does."""
+    n = tight.shape[0]
+    first = jnp.where(tight, jnp.arange(n, dtype=jnp.int32)[:, None], n).min(0)
+    return jnp.where(first < n, first, -1)
+
+
 def _shortest_tree(rc, has_flow, spare, real, sink):
     """Distances and a shortest-path tree in the residual graph (reduced costs ``rc`` >= 0).
 
     Rows with spare vehicles are the roots (distance 0).  Forward arcs row i -> column j cost
-    ``rc_ij``; backward arcs column j -> row i (where ``has_flow``) cost 0.  Predecessors
-    change only on a strict improvement, so they form a tree.  Only distances up to the nearest
-    ``sink`` column (one with a deficit) are needed (a phase raises potentials by at most that),
-    so labels beyond the best one found so far are not relaxed: fewer rounds.  Returns (d_row,
-    d_col, pred_row (column or -1 at a root / unreached), pred_col (row)); a distance beyond
-    the nearest sink's is only an upper bound, or INF.
+    ``rc_ij``; backward arcs column j -> row i (where ``has_flow``) cost 0.  Only distances up
+    to the nearest ``sink`` column (one with a deficit) are needed (a phase raises potentials by
+    at most that), so labels beyond the best one found so far are not relaxed: fewer rounds.
+
+    The rounds carry distances only (a fused add-and-min per arc, ~5x cheaper at N = 400 than
+    tracking the minimiser too) and the half-round ``step`` at which each label last improved.
+    The tree comes after: each node's predecessor is its first tight arc from a node labelled
+    at an earlier step; the predecessor that set a final label had its final label by then, so
+    one exists, and steps fall strictly along the tree: no cycle, even over zero-cost arcs.
+    Both reductions run over the leading axis (the backward arcs transposed), XLA CPU's faster.
+
+    Returns (d_row, d_col, pred_row (column or -1 at a root / unreached), pred_col (row or -1));
+    a distance beyond the nearest sink's is only an upper bound (and may have no predecessor),
+    or INF.
     """
     n = spare.shape[0]
     d_row = jnp.where((spare > 0) & real, 0.0, INF)
-    d_col = jnp.full(n, INF)
-    pred_row = jnp.full(n, -1, jnp.int32)
-    pred_col = jnp.full(n, -1, jnp.int32)
-    back = jnp.where(has_flow, 0.0, INF)
+    back_t = jnp.where(has_flow.T, 0.0, INF)  # (col, row)
+    zeros = jnp.zeros(n, jnp.int32)
 
     def relax(carry):
-        d_row, d_col, pred_row, pred_col, _ = carry
-        cand = d_row[:, None] + rc  # (row, col)
-        best, arg = min_and_first_argmin(cand, 0)
+        d_row, d_col, step_row, step_col, k, _ = carry
+        best = (d_row[:, None] + rc).min(0)
         bound = jnp.min(jnp.where(sink, jnp.minimum(best, d_col), INF))  # nearest sink so far
         better_c = (best < d_col) & (best <= bound)
         d_col = jnp.where(better_c, best, d_col)
-        pred_col = jnp.where(better_c, arg, pred_col)
-        cand = back + d_col[None, :]  # (row, col): reach row i from column j
-        best, arg = min_and_first_argmin(cand, 1)
+        step_col = jnp.where(better_c, 2 * k + 1, step_col)
+        best = (back_t + d_col[:, None]).min(0)
         better_r = (best < d_row) & (best <= bound)
         d_row = jnp.where(better_r, best, d_row)
-        pred_row = jnp.where(better_r, arg, pred_row)
-        return d_row, d_col, pred_row, pred_col, jnp.any(better_c) | jnp.any(better_r)
+        step_row = jnp.where(better_r, 2 * k + 2, step_row)
+        return d_row, d_col, step_row, step_col, k + 1, jnp.any(better_c) | jnp.any(better_r)
 
-    carry = jax.lax.while_loop(lambda c: c[4], relax, (d_row, d_col, pred_row, pred_col, jnp.bool_(True)))
-    return carry[:4]
+    init = (d_row, jnp.full(n, INF), zeros, zeros, jnp.int32(0), jnp.bool_(True))
+    d_row, d_col, step_row, step_col, _, _ = jax.lax.while_loop(lambda c: c[5], relax, init)
+    tight_c = (d_row[:, None] + rc == d_col[None, :]) & (step_row[:, None] < step_col[None, :])  # (row, col)
+    pred_col = jnp.where(d_col < INF, _first_tight(tight_c), -1)
+    tight_r = (back_t + d_col[:, None] == d_row[None, :]) & (step_col[:, None] < step_row[None, :])  # (col, row)
+    pred_row = jnp.where((d_row < INF) & (step_row > 0), _first_tight(tight_r), -1)
+    return d_row, d_col, pred_row, pred_col
 
 
 def _sibling_prefix(parent, amount):

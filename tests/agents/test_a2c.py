@@ -297,7 +297,7 @@ def test_resume_names_every_differing_field(tmp_path, capsys):
                      "--updates-per-call", "2", "--seed", "5", "--solver", "highs", "--no-progress",
                      "--out", str(run), "--resume"])
     err = capsys.readouterr().err
-    assert rc == 2 and "scenario.steps: 4 vs 5" in err and "env.solver.backend: 'ssp' vs 'highs'" in err
+    assert rc == 2 and "scenario.steps: 4 vs 5" in err and "env.solver.backend: 'auto' vs 'highs'" in err
 
 
 def test_a_corrupt_checkpoint_is_named(tmp_path):
