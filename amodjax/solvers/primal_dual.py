@@ -122,6 +122,21 @@ def _sibling_prefix(parent, amount):
     return jnp.where(sibling, amount[None, :], 0).sum(1)
 
 
+def _offer_to_first(arcs, offer, want):
+    """Each row offers its ``offer`` (N,) to its first column over ``arcs`` (N, N) that still
+    ``want``s (N,) some; each column takes its offers in row order up to its want.
+
+    Returns (col, take) (N,): each row's column (any index where it takes nothing) and what it
+    gives there.
+    """
+    n = offer.shape[0]
+    ok = arcs & (want > 0)[None, :] & (offer > 0)[:, None]
+    col = jnp.where(ok, jnp.arange(n, dtype=jnp.int32)[None, :], n).min(1)  # n: no such column
+    offer = jnp.where(col < n, offer, 0)
+    col = jnp.minimum(col, n - 1)
+    return col, jnp.clip(want[col] - _sibling_prefix(jnp.where(offer > 0, col, -1), offer), 0, offer)
+
+
 def _children_sum(parent, amount):
     """(N,) per node, the total ``amount`` of the nodes whose ``parent`` it is (-1: none)."""
     return jnp.zeros_like(amount).at[jnp.maximum(parent, 0)].add(jnp.where(parent >= 0, amount, 0))
@@ -198,11 +213,7 @@ def _tree_flow(x, spare, want, admissible, on_level, pred_row, pred_col, reached
     col_parent = jnp.where(reached_col, pred_col, -1)
     row_parent = jnp.where(root, -1, pred_row)
     offer = jnp.where(on_level, _path_capacity(cap_row, row_parent, col_parent), 0)
-    ok = admissible & (want > 0)[None, :] & (offer > 0)[:, None] & (idx[None, :] != row_parent[:, None])
-    sink = jnp.where(ok, idx[None, :], n).min(1)  # each row's first admissible sink; n = none
-    offer = jnp.where(sink < n, offer, 0)
-    sink = jnp.minimum(sink, n - 1)
-    claim = jnp.clip(want[sink] - _sibling_prefix(jnp.where(offer > 0, sink, -1), offer), 0, offer)
+    sink, claim = _offer_to_first(admissible & (idx[None, :] != row_parent[:, None]), offer, want)
     claimed = jnp.zeros(n, want.dtype).at[sink].add(claim)
     grant_row, grant_col, sent, served = _tree_grants(claim, want - claimed, cap_row, row_parent, col_parent)
     x = x.at[idx, sink].add(sent)  # rows' direct arcs to their sinks
@@ -220,14 +231,9 @@ def _direct_fill(x, spare, want, arcs, rounds):
     segmented prefix sum, no (N, N) cumulative sum); a few rounds settle most of a level, the
     tree flow takes the rest.  Returns (x, spare, want left).
     """
-    n = spare.shape[0]
-    idx = jnp.arange(n, dtype=jnp.int32)
+    idx = jnp.arange(spare.shape[0], dtype=jnp.int32)
     for _ in range(rounds):
-        ok = arcs & (want > 0)[None, :] & (spare > 0)[:, None]
-        col = jnp.where(ok, idx[None, :], n).min(1)  # (N,) each row's first admissible column; n = none
-        offer = jnp.where(col < n, spare, 0)
-        col = jnp.minimum(col, n - 1)
-        give = jnp.clip(want[col] - _sibling_prefix(jnp.where(offer > 0, col, -1), offer), 0, offer)
+        col, give = _offer_to_first(arcs, spare, want)
         x = x.at[idx, col].add(give)
         spare = spare - give
         want = want.at[col].add(-give)

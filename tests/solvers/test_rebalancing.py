@@ -195,9 +195,9 @@ def test_default_is_deterministic_and_jittable():
 
 @pytest.mark.parametrize("n", [16, 32])
 def test_the_default_is_ssp_on_small_cities_and_pd_from_32_regions(n):
-    from amodjax.solvers.primal_dual import SEQUENTIAL_FROM
+    from amodjax.solvers.auto import PD_FROM
 
-    expected = "ssp" if n < SEQUENTIAL_FROM else "pd"
+    expected = "ssp" if n < PD_FROM else "pd"
     rng = np.random.default_rng(n)
     idle, desired, t = batch([random_instance(rng, n, True, (1, 30)) for _ in range(6)])
     keys = jax.random.split(jax.random.PRNGKey(0), idle.shape[0])
