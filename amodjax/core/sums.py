@@ -56,11 +56,10 @@ _BLOCK = 16  # entries per block of count_cumsum's two-level scan
 def count_cumsum(counts: jax.Array, axis: int = -1) -> jax.Array:
     """``jnp.cumsum(counts, axis)`` for integer counts (vehicles, requests), as two small matmuls.
 
-    XLA's CPU backend lowers ``cumsum`` to a reduce-window that costs O(N) per entry (a (400,
-    400) cumsum: ~2 ms); here a running sum inside blocks of 16 entries and one across the
-    blocks' totals, each a float32 matmul with a triangular 0/1 matrix (~5x faster at N = 400,
-    ~6x at N = 16).  Exact while every partial sum stays below 2**24 (16.7 million) in
-    magnitude, far above any fleet or demand count here; returns ``counts``' dtype.
+    XLA's CPU backend lowers ``cumsum`` to a reduce-window that costs O(N) per entry; here a
+    running sum inside blocks of 16 entries and one across the blocks' totals, each a float32
+    matmul with a triangular 0/1 matrix.  Exact while every partial sum stays below 2**24 (16.7
+    million) in magnitude, far above any fleet or demand count here; returns ``counts``' dtype.
     """
     counts = jnp.asarray(counts)
     x = jnp.moveaxis(counts, axis, -1).astype(jnp.float32)

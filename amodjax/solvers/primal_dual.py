@@ -72,7 +72,7 @@ def _shortest_tree(rc, has_flow, spare, real, sink):
     to the nearest ``sink`` column (one with a deficit) are needed (a phase raises potentials by
     at most that), so labels beyond the best one found so far are not relaxed: fewer rounds.
 
-    The rounds carry distances only (a fused add-and-min per arc, ~5x cheaper at N = 400 than
+    The rounds carry distances only (a fused add-and-min per arc, much cheaper on XLA CPU than
     tracking the minimiser too) and the half-round ``step`` at which each label last improved.
     The tree comes after: each node's predecessor is its first tight arc from a node labelled
     at an earlier step; the predecessor that set a final label had its final label by then, so
@@ -114,7 +114,7 @@ def _sibling_prefix(parent, amount):
     """For each node, the total ``amount`` of its earlier siblings (same ``parent``, lower index).
 
     One masked (N, N) row sum.  (Cheaper than a cumulative sum, which XLA CPU lowers to an
-    O(N^3) reduce-window, ~2 ms at N = 400, or a sort-based segmented scan, ~0.2 ms.)
+    O(N^3) reduce-window, or a sort-based segmented scan.)
     """
     n = parent.shape[0]
     earlier = jnp.arange(n)[None, :] < jnp.arange(n)[:, None]
@@ -281,7 +281,7 @@ def primal_dual(idle, desired, cost, mask, max_phases: int, direct_rounds: int =
 
 # From this many regions a vmapped batch is solved one instance after another (``lax.map``):
 # under ``vmap`` every instance would run as many phases and Bellman-Ford rounds as the
-# slowest one of the batch, ~2x the work at N = 64 (measured: ``benchmarks/RESULTS.md``).
+# slowest one of the batch (see ``benchmarks/RESULTS.md`` §1b).
 SEQUENTIAL_FROM = 32
 
 
