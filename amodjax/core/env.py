@@ -141,10 +141,11 @@ def matching_step(state: EnvState, requests: jax.Array, scenario: Scenario, conf
     """Sub-step 1: match ``requests`` (N, N) of step ``state.t`` to idle vehicles."""
     t = state.t
     if config.matching_objective == "price":
-        weight, rank = scenario.price[t], scenario.price_rank[t]
+        weight, rank, position = scenario.price[t], scenario.price_rank[t], scenario.price_position[t]
     else:
-        weight, rank = scenario.price[t] - scenario.cost_per_step * scenario.trip_time[t], scenario.profit_rank[t]
-    served = match(state.idle, requests.astype(jnp.int32), weight, rank)
+        weight = scenario.price[t] - scenario.cost_per_step * scenario.trip_time[t]
+        rank, position = scenario.profit_rank[t], scenario.profit_position[t]
+    served = match(state.idle, requests.astype(jnp.int32), weight, rank, position)
     return apply_matching(state, served, requests, scenario, config)
 
 

@@ -29,8 +29,8 @@ class ScenarioError(ValueError):
 # Vehicle counts are exact integers in float32 (observations, relaxed solvers) up to 2**24.
 MAX_FLEET = 2**24
 # Host bytes per (t, i, j) cell while a scenario is built: the float64 inputs, the rankings
-# (int64 during the sort): 58 bytes at peak (tracemalloc, grid 12x12 and 20x20), plus 20
-# for the five float32/int32 device copies.
+# (int64 during the sort): 56 bytes at peak (tracemalloc, grid 12x12 and 20x20), plus 20
+# for the device copies (three float32/int32 arrays, four int16 rankings).
 BYTES_PER_CELL = 80
 
 
@@ -72,8 +72,11 @@ class Scenario:
       adjacency:        (N, N) float     GCN graph with self-loops (0/1), zero for padding.
       node_mask:        (N,) bool        True for real regions, False for padding.
       coords:           (N, 2) float     region positions for plots (grid row/col or lat/lon).
-      price_rank:       (H, N, N) int32  per (t, origin): destinations by descending price.
-      profit_rank:      (H, N, N) int32  same by descending ``price - cost_per_step * trip_time``.
+      price_rank:       (H, N, N) int16  per (t, origin): destinations by descending price
+                                         (int32 from 32,768 regions on; see ``index_dtype``).
+      price_position:   (H, N, N) int16  its inverse: where destination j stands in origin i's order.
+      profit_rank:      (H, N, N) int16  same by descending ``price - cost_per_step * trip_time``.
+      profit_position:  (H, N, N) int16  its inverse.
       expected_revenue: (H, N) float     ``sum_j demand_rate * price`` per origin (observations).
       steps:            static int       episode length T.
       queue_length:     static int       1 + the longest trip or rebalancing time (in-transit queue).
@@ -90,7 +93,9 @@ class Scenario:
     node_mask: jax.Array
     coords: jax.Array
     price_rank: jax.Array
+    price_position: jax.Array
     profit_rank: jax.Array
+    profit_position: jax.Array
     expected_revenue: jax.Array
     steps: int = struct.field(pytree_node=False)
     queue_length: int = struct.field(pytree_node=False)
@@ -156,16 +161,44 @@ def knn_adjacency(travel_time: np.ndarray, k: int) -> np.ndarray:
     return a
 
 
+def index_dtype(num_regions: int) -> np.dtype:
+    """Dtype of the rankings' region indices: int16 (half of int32's memory, and the matching
+    gathers with it about as fast) while it holds every index, else int32."""
+    return np.dtype(np.int16 if num_regions <= np.iinfo(np.int16).max else np.int32)
+
+
 def _rank_desc(weight: np.ndarray, tie_break: np.ndarray) -> np.ndarray:
     """Per (t, origin): destinations by descending ``weight``, ties by descending
-    ``tie_break``, then by index.  (H, N, N) int32.
+    ``tie_break``, then by index.  (H, N, N) of :func:`index_dtype`.
 
     Ties in price are broken towards the higher-profit (shorter) trip: the matching LP is
     indifferent, and this is the vertex HiGHS returns on the reference's golden episodes.
     """
     n = weight.shape[-1]
     index = np.broadcast_to(np.arange(n), weight.shape)
-    return np.lexsort((index, -tie_break, -weight), axis=-1).astype(np.int32)
+    return np.lexsort((index, -tie_break, -weight), axis=-1).astype(index_dtype(n))
+
+
+def _positions(rank: np.ndarray) -> np.ndarray:
+    """The inverse of each ranking in ``rank`` (..., N, N): ``position[..., i, rank[..., i, k]] = k``.
+
+    One step at a time, so the fancy-index temporaries stay (N, N).
+    """
+    n = rank.shape[-1]
+    flat = rank.reshape(-1, n, n)
+    position = np.empty_like(flat)
+    rows = np.arange(n)[:, None]
+    order = np.broadcast_to(np.arange(n, dtype=rank.dtype), (n, n))
+    for t, r in enumerate(flat):
+        position[t, rows, r] = order
+    return position.reshape(rank.shape)
+
+
+def _rankings(price: np.ndarray, profit: np.ndarray) -> dict[str, jax.Array]:
+    """The matching's destination orders by price and by profit (ties by the other), and their inverses."""
+    price_rank, profit_rank = _rank_desc(price, profit), _rank_desc(profit, price)
+    return dict(price_rank=jnp.asarray(price_rank), price_position=jnp.asarray(_positions(price_rank)),
+                profit_rank=jnp.asarray(profit_rank), profit_position=jnp.asarray(_positions(profit_rank)))
 
 
 def make_scenario(
@@ -255,8 +288,7 @@ def make_scenario(
         adjacency=jnp.asarray(adjacency, f32),
         node_mask=jnp.asarray(mask),
         coords=jnp.asarray(coords, f32),
-        price_rank=jnp.asarray(_rank_desc(price, price - cost * trip_time)),
-        profit_rank=jnp.asarray(_rank_desc(price - cost * trip_time, price)),
+        **_rankings(price, price - cost * trip_time),
         expected_revenue=jnp.asarray((rate * price).sum(-1), f32),
         steps=int(steps),
         queue_length=queue_length,

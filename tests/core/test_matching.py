@@ -9,15 +9,16 @@ import numpy as np
 import pytest
 
 from amodjax.core.matching import match
-from amodjax.core.scenario import _rank_desc
+from amodjax.core.scenario import _positions, _rank_desc
 from amodjax.solvers.exact import matching_lp
 
 match_jit = jax.jit(match)
 
 
 def _greedy(idle, requests, weight, tie):
-    rank = _rank_desc(weight[None], tie[None])[0]
-    return np.asarray(match_jit(idle.astype(np.int32), requests.astype(np.int32), weight.astype(np.float32), rank))
+    rank = _rank_desc(weight[None], tie[None])
+    return np.asarray(match_jit(idle.astype(np.int32), requests.astype(np.int32), weight.astype(np.float32),
+                                rank[0], _positions(rank)[0]))
 
 
 def _check(idle, requests, weight, tie):
@@ -56,3 +57,20 @@ def test_matching_equals_cplex_on_all_logged_lps(data_dir):
         cplex = sum(f * price[i, j] for i, j, f in m["cplex_flow"])
         served = _greedy(idle, requests, price, np.zeros_like(price))
         assert (served * price).sum() == pytest.approx(cplex, rel=1e-6), f"t={s['t']}"
+
+
+def test_scenario_positions_invert_its_rankings():
+    """The matching gathers served trips back by ``*_position``: it must be each ranking's inverse."""
+    from amodjax.cities import load_scenario
+    from amodjax.core.scenario import index_dtype
+
+    scenario = load_scenario("grid4x4")
+    n = scenario.num_regions
+    identity = np.broadcast_to(np.arange(n), scenario.price_rank.shape)
+    for rank, position in ((scenario.price_rank, scenario.price_position),
+                           (scenario.profit_rank, scenario.profit_position)):
+        rank, position = np.asarray(rank), np.asarray(position)
+        assert rank.dtype == position.dtype == np.int16
+        np.testing.assert_array_equal(np.take_along_axis(rank, position, -1), identity)
+        np.testing.assert_array_equal(np.take_along_axis(position, rank, -1), identity)
+    assert index_dtype(32_767) == np.int16 and index_dtype(32_768) == np.int32
