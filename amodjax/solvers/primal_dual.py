@@ -268,8 +268,15 @@ def primal_dual(idle, desired, cost, mask, max_phases: int, direct_rounds: int =
         # fill those from spare rows greedily, then route what is left along the tree.
         admissible = (cost + p[:, None] - q[None, :] <= 0.0) & sink[None, :]
         want = jnp.where(sink, deficit, 0)
-        x, spare, want = _direct_fill(x, spare, want, admissible & (spare > 0)[:, None], direct_rounds)
-        x, spare, want = _tree_flow(x, spare, want, admissible, d_row <= level, pred_row, pred_col, d_col < INF)
+        # Most phases of heavy instances repeat a level the tree did not finish; their spare rows
+        # then have no direct admissible arc left, and the fill is skipped (one instance at a time
+        # from SEQUENTIAL_FROM regions, so this ``cond`` is a real branch there).
+        direct = admissible & (spare > 0)[:, None]
+        x, spare, want = jax.lax.cond(direct.any(), lambda: _direct_fill(x, spare, want, direct, direct_rounds),
+                                      lambda: (x, spare, want))
+        x, spare, want = jax.lax.cond(  # a level the direct fill finished needs no tree
+            want.any(), lambda: _tree_flow(x, spare, want, admissible, d_row <= level, pred_row, pred_col, d_col < INF),
+            lambda: (x, spare, want))
         new_deficit = jnp.where(sink, want, deficit)
         return k + 1, x, spare, new_deficit, p, q, jnp.any(new_deficit != deficit)
 
