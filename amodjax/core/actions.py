@@ -37,7 +37,12 @@ def desired_counts(action: jax.Array, idle: jax.Array, mask: jax.Array) -> jax.A
     """``floor(a_i * sum_k idle_k)`` (paper; so ``sum(desired) <= sum(idle)``), int32 (N,)."""
     a = sanitize_action(action, mask)
     total = idle.sum()
-    desired = jnp.floor(a * total.astype(jnp.float32)).astype(jnp.int32)
+    share = a * total.astype(jnp.float32)
+    # Four float32 ulps up before the floor: the renormalised action carries rounding, and an
+    # exact share must floor to itself.  Without it equal distribution over 14 regions with 1,400
+    # vehicles desires 99 per region when the action is computed at run time (1/14 renormalised
+    # sums to just above 1), 100 when XLA folds it as a constant, and the reference's float64: 100.
+    desired = jnp.floor(share * (1 + 4 * jnp.finfo(jnp.float32).eps)).astype(jnp.int32)
     # float rounding can push the sum one over: take the excess from the largest entries
     excess = jnp.maximum(desired.sum() - total, 0)
     return desired - (jnp.arange(idle.shape[0]) == jnp.argmax(desired)) * excess

@@ -267,3 +267,18 @@ def test_stepping_to_counts_equals_stepping_to_the_action_that_gives_them():
     by_counts = jax.jit(env.step_to_counts)(jax.random.key(2), state, counts, scenario)
     info = {k: v for k, v in by_action[4].items() if k != "action_sanitised"}
     chex.assert_trees_all_equal((by_action[:4], info, by_action[5]), (by_counts[:4], by_counts[4], by_counts[5]))
+
+
+@pytest.mark.parametrize("regions", [10, 12, 13, 14, 15, 17, 18])
+def test_an_exact_share_of_the_fleet_floors_to_itself_however_it_is_compiled(regions):
+    """ED desires total / N per region when N divides the fleet (the reference's float64 floor),
+    whether the action is computed at run time or folded as a constant by XLA."""
+    mask = np.ones(regions, bool)
+    for total in (regions * 7, regions * 100, regions * 194):
+        idle = np.zeros(regions, np.int32)
+        idle[0] = total
+        at_run_time = jax.jit(lambda m, i: desired_counts(m.astype(np.float32) / m.sum(), i, m))(mask, idle)
+        folded = jax.jit(lambda idle=idle: desired_counts(np.ones(regions, np.float32) / regions, idle, mask))()
+        np.testing.assert_array_equal(at_run_time, total // regions)
+        np.testing.assert_array_equal(folded, total // regions)
+        assert int((1 / regions) * total) == total // regions  # the reference's arithmetic
