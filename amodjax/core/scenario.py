@@ -278,9 +278,14 @@ def make_scenario(
     reachable = off_diag | np.eye(n, dtype=bool)
     queue_length = 1 + int(max(trip_time.max(), reb[reachable].max()))
     f32 = float  # the default float dtype: float32, or float64 under jax.enable_x64
+    stored_price = jnp.asarray(price, f32)
+    # Ranked as stored: prices that differ only below float32's precision are ties here, as in the
+    # matching's objective, so a padded, stacked or sub-selected copy keeps the same order.
+    price_as_used = np.asarray(stored_price)
+    cost_as_used = np.asarray(jnp.asarray(cost, f32))
     return Scenario(
         demand_rate=jnp.asarray(rate, f32),
-        price=jnp.asarray(price, f32),
+        price=stored_price,
         trip_time=jnp.asarray(trip_time, jnp.int32),
         rebalancing_time=jnp.asarray(reb, jnp.int32),
         initial_idle=jnp.asarray(idle, jnp.int32),
@@ -288,7 +293,7 @@ def make_scenario(
         adjacency=jnp.asarray(adjacency, f32),
         node_mask=jnp.asarray(mask),
         coords=jnp.asarray(coords, f32),
-        **_rankings(price, price - cost * trip_time),
+        **_rankings(price_as_used, price_as_used - cost_as_used * trip_time.astype(price_as_used.dtype)),
         expected_revenue=jnp.asarray((rate * price).sum(-1), f32),
         steps=int(steps),
         queue_length=queue_length,

@@ -158,3 +158,29 @@ def test_pad_and_stack_masks_extra_regions(nyc4):
     assert np.asarray(both.node_mask).sum(1).tolist() == [16, 3]
     with pytest.raises(ScenarioError, match="pad"):
         pad(nyc4, 4)
+
+
+def test_prices_equal_in_float32_tie_so_padding_stacking_and_selecting_keep_the_matching_order():
+    """Padding, stacking and selecting regions rebuild the rankings from the stored (float32)
+    prices: prices that differ only below float32's precision must tie in the first build too
+    (as in the matching's objective), or a padded city matches differently from itself.  Chicago
+    and NYC Manhattan-north have such prices; here destination 2 is dearer than 1 in float64 only,
+    and the tie goes to the shorter trip (the higher profit)."""
+    f = scenario_module._host_fields(grid_city(3, 3, steps=4))
+    price = f["price"].astype(np.float64)
+    price[:, 0, 1], price[:, 0, 2] = 10.0, 10.0 * (1 + 1e-9)
+    assert np.float32(price[0, 0, 1]) == np.float32(price[0, 0, 2])
+    f["trip_time"] = f["trip_time"].copy()
+    f["trip_time"][:, 0, 1], f["trip_time"][:, 0, 2] = 1, 3
+    city_ = scenario_module.make_scenario(**{**f, "price": price})
+    position = np.asarray(city_.price_position)
+    assert (position[:, 0, 1] < position[:, 0, 2]).all()  # a tie in float32: the shorter trip first
+
+    def real_order(s, n=city_.num_regions):  # each real origin's real destinations in matching order
+        r = np.asarray(s.price_rank)[:, :n]
+        return np.stack([r[t, i][r[t, i] < n] for t in range(r.shape[0]) for i in range(n)])
+
+    bigger = grid_city(4, 4, steps=4)
+    for other in (pad(city_, 13), scenario_module.city(stack([city_, bigger]), 0),
+                  select_regions(city_, range(city_.num_regions))):
+        np.testing.assert_array_equal(real_order(other)[: len(real_order(city_))], real_order(city_))
