@@ -38,6 +38,7 @@ import optax
 from flax import struct
 from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
+from jax.tree_util import Partial
 
 from amodjax import distributed
 from amodjax.agents.distributions import MaskedDirichlet
@@ -154,6 +155,33 @@ def _record_sample(tr: Transition):
     return tr.obs, tr.action, tr.reward, tr.info
 
 
+@dataclass(frozen=True)
+class Actor:
+    """What turns actor parameters and an observation into an action: the acting part of an
+    :class:`A2CConfig`.  Hashable, so the policies of checkpoints that act alike (whatever their
+    training hyper-parameters) are one pytree structure and share one compiled evaluation.
+    """
+
+    network: NetworkKind
+    grid_shape: tuple[int, int] | None
+    ed_start: bool
+    min_concentration: float
+    mode: ActionMode = "mean"
+
+    def concentration(self, actor_params, obs: jax.Array, scenario: Scenario) -> jax.Array:
+        """(N,) Dirichlet concentration at ``obs`` (N, F): the network's output + ``min_concentration``."""
+        actor = make_actor_critic(self.network, num_regions=scenario.num_regions, grid_shape=self.grid_shape,
+                                  ed_start=self.ed_start)[0]
+        conc = actor.apply(actor_params, obs, scenario.adjacency, scenario.node_mask)
+        if self.min_concentration:
+            conc = jnp.where(scenario.node_mask, conc + self.min_concentration, conc)
+        return conc
+
+    def __call__(self, actor_params, key: jax.Array, obs: jax.Array, state, scenario: Scenario) -> jax.Array:
+        dist = MaskedDirichlet(self.concentration(actor_params, obs, scenario), scenario.node_mask)
+        return dist.mean() if self.mode == "mean" else dist.sample(seed=key)
+
+
 class A2C:
     """Actor-critic networks of one kind plus the loss of a batch of episodes on a scenario.
 
@@ -183,27 +211,28 @@ class A2C:
         return make_actor_critic(self.config.network, num_regions=scenario.num_regions,
                                  grid_shape=self.config.grid_shape, ed_start=self.config.ed_start)
 
+    def actor(self, mode: ActionMode = "mean") -> Actor:
+        """The acting part of this agent: Dirichlet mean or sample."""
+        if mode not in ACTION_MODES:
+            raise ValueError(f"action mode must be one of {ACTION_MODES}, got {mode!r}")
+        c = self.config
+        return Actor(c.network, c.grid_shape, c.ed_start, c.min_concentration, mode)
+
     def concentration(self, actor_params, obs: jax.Array, scenario: Scenario) -> jax.Array:
         """(N,) Dirichlet concentration at ``obs`` (N, F): the actor's output + ``min_concentration`` (real regions)."""
-        conc = self.networks(scenario)[0].apply(actor_params, obs, scenario.adjacency, scenario.node_mask)
-        if self.config.min_concentration:
-            conc = jnp.where(scenario.node_mask, conc + self.config.min_concentration, conc)
-        return conc
+        return self.actor().concentration(actor_params, obs, scenario)
 
     def value(self, critic_params, obs: jax.Array, scenario: Scenario) -> jax.Array:
         """() state value at ``obs`` (N, F)."""
         return self.networks(scenario)[1].apply(critic_params, obs, scenario.adjacency, scenario.node_mask)
 
-    def policy(self, actor_params, mode: ActionMode = "mean"):
-        """A :data:`amodjax.core.episode.Policy` from actor parameters: Dirichlet mean or sample."""
-        if mode not in ACTION_MODES:
-            raise ValueError(f"action mode must be one of {ACTION_MODES}, got {mode!r}")
+    def policy(self, actor_params, mode: ActionMode = "mean") -> Partial:
+        """A :data:`amodjax.core.episode.Policy` from actor parameters: Dirichlet mean or sample.
 
-        def act(key, obs, state, scenario):
-            dist = MaskedDirichlet(self.concentration(actor_params, obs, scenario), scenario.node_mask)
-            return dist.mean() if mode == "mean" else dist.sample(seed=key)
-
-        return act
+        A ``Partial`` of the :class:`Actor`: a pytree whose leaves are the parameters, so a compiled
+        evaluation takes it as an argument and serves every checkpoint that acts alike.
+        """
+        return Partial(self.actor(mode), actor_params)
 
     def init(self, key: jax.Array, scenario: Scenario) -> TrainState:
         init_key, run_key = jax.random.split(key)

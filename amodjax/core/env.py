@@ -246,6 +246,13 @@ class AMoDEnv:
     def __init__(self, config: EnvConfig | None = None):
         self.config = config or EnvConfig()
 
+    # equal by configuration (all it holds): a jit static argument, shared by equal environments
+    def __eq__(self, other) -> bool:
+        return type(other) is type(self) and self.config == other.config
+
+    def __hash__(self) -> int:
+        return hash(self.config)
+
     def reset(self, key: jax.Array, scenario: Scenario) -> tuple[jax.Array, EnvState]:
         """Start an episode whose demand is drawn from ``key``; returns (obs (N, F), state)."""
         state = initial_state(key, scenario)

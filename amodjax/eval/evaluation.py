@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import time
+from functools import partial
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 from jax.sharding import AxisType, NamedSharding, PartitionSpec
+from jax.tree_util import Partial
 
 from amodjax.core.env import AMoDEnv
 from amodjax.core.episode import Policy, batch_rollout, episode_keys, episode_totals
@@ -29,6 +31,13 @@ def episode_sharding(devices: int | None = None) -> NamedSharding | None:
     return NamedSharding(mesh, PartitionSpec("episodes"))
 
 
+@partial(jax.jit, static_argnums=0)
+def _batch_totals(env: AMoDEnv, policy: Partial, keys: jax.Array, scenario: Scenario) -> dict:
+    """Per-episode totals of a batch.  Policy and scenario are arguments, not constants: evaluations
+    of one shape (cities, checkpoints acting alike) share the compilation, and compute as training did."""
+    return episode_totals(batch_rollout(env, policy, keys, scenario))
+
+
 def evaluate_policy(
     env: AMoDEnv, policy: Policy, scenario: Scenario, episodes: int, batch: int, seed: int,
     devices: int | None = 1,
@@ -36,7 +45,8 @@ def evaluate_policy(
     """Run ``episodes`` episodes in vmapped batches of ``batch``; per-episode totals and timing.
 
     The last batch is padded to full size so one compiled function serves every batch.
-    ``compile_s`` is the first call's extra time; ``wall_s`` excludes it.  With ``devices``
+    ``compile_s`` is the first call's extra time (0 when an evaluation of the same shapes, policy
+    structure and environment compiled it before); ``wall_s`` excludes it.  With ``devices``
     > 1 (``None``: all that JAX sees, over every process of a multi-process run) each batch is
     split over the devices (``jax.sharding``; the batch is rounded up to a multiple of the device
     count); results are identical.
@@ -53,13 +63,14 @@ def evaluate_policy(
     keys = jnp.concatenate([keys, jnp.repeat(keys[-1:], n_batches * batch - episodes, axis=0)])
     if sharding is not None:
         keys = put(keys, sharding)
-    run = jax.jit(lambda k: episode_totals(batch_rollout(env, policy, k, scenario)))
+    policy = policy if isinstance(policy, Partial) else Partial(policy)
 
     t0 = time.perf_counter()
-    compiled = run.lower(keys[:batch]).compile()
+    compiled = _batch_totals.lower(env, policy, keys[:batch], scenario).compile()
     compile_s = time.perf_counter() - t0
     t0 = time.perf_counter()
-    parts = [jax.block_until_ready(compiled(keys[b * batch : (b + 1) * batch])) for b in range(n_batches)]
+    parts = [jax.block_until_ready(compiled(policy, keys[b * batch : (b + 1) * batch], scenario))
+             for b in range(n_batches)]
     wall_s = time.perf_counter() - t0
     parts = fetch(parts)  # with several processes, every process gets every episode's totals
     per_episode = {k: np.concatenate([p[k] for p in parts])[:episodes] for k in KPIS}
