@@ -56,7 +56,7 @@ from amodjax.configs import differences
 from amodjax.core.env import AMoDEnv
 from amodjax.core.episode import ACTION_MODES, batch_rollout, episode_keys, episode_totals
 from amodjax.core.scenario import Scenario, ScenarioError, city, stack
-from amodjax.eval.evaluation import episode_sharding, evaluate_policy, summarize
+from amodjax.eval.evaluation import episode_sharding, summarize
 from amodjax.io import atomic_write_text
 from amodjax.policies.heuristics import equal_distribution
 
@@ -223,12 +223,26 @@ def make_validator(agent, env: AMoDEnv, episodes: int, seed: int):
     return validate
 
 
-def evaluate_seeds(agent, env: AMoDEnv, scenario: Scenario, actor_params, episodes: int, seed: int, mode: str):
-    """Per-episode KPIs (S, episodes) of each seed's policy on the held-out demand seeds (one compiled call)."""
+def make_evaluator(agent, env: AMoDEnv, episodes: int, seed: int, mode: str):
+    """``evaluate(actor_params (S, ...), scenario) -> (per-seed KPIs, ED's KPIs)`` on held-out demand seeds.
+
+    Per-episode KPIs (``episodes``,) of each seed's policy (a list of S dicts) and of ED, in one
+    compiled call; the scenario is an argument, so cities of one shape share the compilation.
+    """
     keys = episode_keys(seed, episodes)
-    run = jax.jit(jax.vmap(lambda p: episode_totals(batch_rollout(env, agent.policy(p, mode), keys, scenario))))
-    totals = jax.tree.map(np.asarray, run(actor_params))
-    return [{k: v[i] for k, v in totals.items()} for i in range(len(jax.tree.leaves(actor_params)[0]))]
+
+    @jax.jit
+    def run(actor_params, scenario):
+        def totals(policy):
+            return episode_totals(batch_rollout(env, policy, keys, scenario))
+
+        return jax.vmap(lambda p: totals(agent.policy(p, mode)))(actor_params), totals(equal_distribution)
+
+    def evaluate(actor_params, scenario):
+        per_seed, ed = jax.tree.map(np.asarray, run(actor_params, scenario))
+        return [{k: v[i] for k, v in per_seed.items()} for i in range(len(jax.tree.leaves(actor_params)[0]))], ed
+
+    return evaluate
 
 
 def _gain(reward: float, ed_reward: float) -> float:
@@ -450,11 +464,11 @@ def report(args, run: Run, agent, last_actor, best_actor, train_wall: float, fir
     config, env, seeds, dirs, vals, best = run.config, run.env, run.seeds, run.dirs, run.vals, run.best
     # best and last of every seed in one compiled call per city: (2S, ...) parameters
     both = jax.tree.map(lambda *xs: jnp.concatenate([jnp.stack(xs[:-1]), xs[-1]]), *best_actor, last_actor)
+    evaluate = make_evaluator(agent, env, args.eval_episodes, args.eval_seed, args.action)
     by_city = {}  # name -> per seed {"policy", "last", "ed", gains}
     for name, scenario in run.cities():
-        per_policy = evaluate_seeds(agent, env, scenario, both, args.eval_episodes, args.eval_seed, args.action)
-        ed = summarize(evaluate_policy(env, equal_distribution, scenario, args.eval_episodes,
-                                       min(args.eval_episodes, 50), args.eval_seed)["per_episode"])
+        per_policy, ed = evaluate(both, scenario)
+        ed = summarize(ed)
         by_city[name] = []
         for i in range(len(seeds)):
             s_best, s_last = summarize(per_policy[i]), summarize(per_policy[len(seeds) + i])
