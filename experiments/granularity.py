@@ -27,6 +27,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from zero_shot import reuse_compilations
 
 from amodjax.cli import evaluate, train
 
@@ -110,6 +111,7 @@ def main() -> None:
     p.add_argument("--runs", type=Path, default=ROOT / "runs" / "granularity")
     p.add_argument("--report-only", action="store_true")
     args = p.parse_args()
+    reuse_compilations(args.runs)
     t0 = time.perf_counter()
     runs = {"single": train_run("single_4x4", SINGLE, args.episodes, 2, args),  # the default batch
             "multi": train_run("multi_4x4_10x10", MULTI, args.multi_episodes, args.multi_batch, args)}

@@ -26,7 +26,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-from zero_shot import EVAL_EPISODES, WITHIN_PCT, evaluate_on, spread
+from zero_shot import EVAL_EPISODES, WITHIN_PCT, evaluate_on, reuse_compilations, spread
 from zero_shot import gain as pct
 
 from amodjax.cli import train
@@ -59,6 +59,7 @@ def main() -> None:
     p.add_argument("--runs", type=Path, default=ROOT / "runs" / "leave_one_out")
     p.add_argument("--report-only", action="store_true", help="evaluate the runs already trained")
     args = p.parse_args()
+    reuse_compilations(args.runs)
     t0 = time.perf_counter()
     runs = {c: {"others": train_on([o for o in args.cities if o != c], args.runs / f"without_{c}", args),
                 "target": train_on([c], args.runs / f"only_{c}", args)} for c in args.cities}

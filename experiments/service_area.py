@@ -30,7 +30,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-from zero_shot import EVAL_EPISODES, EVAL_SEED, WITHIN_PCT, spread
+from zero_shot import EVAL_EPISODES, EVAL_SEED, WITHIN_PCT, reuse_compilations, spread
 from zero_shot import gain as pct
 
 from amodjax.cli import evaluate, train
@@ -115,6 +115,7 @@ def main() -> None:
     p.add_argument("--runs", type=Path, default=ROOT / "runs" / "service_area")
     p.add_argument("--report-only", action="store_true", help="evaluate the runs already trained")
     args = p.parse_args()
+    reuse_compilations(args.runs)
     t0 = time.perf_counter()
     trained = {f: {"inner": train_run(INNER, args.runs / f / "inner4x4", f, args.episodes, args),
                    "full": train_run(CITY, args.runs / f / "full8x8", f, args.full_episodes, args)}

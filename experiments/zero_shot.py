@@ -21,9 +21,11 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import time
 from pathlib import Path
 
+import jax
 import numpy as np
 
 from amodjax.cli import evaluate, train
@@ -44,6 +46,13 @@ def train_city(city: str, features: str, args, runs: Path) -> Path:
         if rc != 0:
             raise SystemExit(f"training {city} ({features}) failed with exit code {rc}")
     return out
+
+
+def reuse_compilations(runs: Path) -> None:
+    """XLA's persistent compilation cache in ``runs/xla_cache`` (unless ``$JAX_COMPILATION_CACHE_DIR``
+    names one): an experiment's trainings mostly share their static shapes, and so do its re-runs."""
+    if not os.environ.get("JAX_COMPILATION_CACHE_DIR"):
+        jax.config.update("jax_compilation_cache_dir", str(runs / "xla_cache"))
 
 
 def evaluate_on(target: str, runs: dict[str, Path], seeds: int, data_dir: Path, out: Path) -> dict[str, list]:
@@ -76,6 +85,7 @@ def main() -> None:
     p.add_argument("--runs", type=Path, default=ROOT / "runs" / "zero_shot")
     p.add_argument("--report-only", action="store_true", help="evaluate the runs already in --runs")
     args = p.parse_args()
+    reuse_compilations(args.runs)
     t0 = time.perf_counter()
     rows, records = [], []
     for features in args.features:
