@@ -29,6 +29,7 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+from zero_shot import seeds_arg  # noqa: E402
 
 from amodjax.cli import train  # noqa: E402
 
@@ -68,7 +69,7 @@ def spread(values) -> str:
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--seeds", type=int, default=5)
+    p.add_argument("--seeds", type=seeds_arg, default=5)
     p.add_argument("--episodes", type=int, default=16_000)
     p.add_argument("--data-dir", type=Path, default=ROOT.parent / "shared" / "data")
     p.add_argument("--runs", type=Path, default=ROOT / "runs" / "learning", help="where checkpoints go")

@@ -27,7 +27,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-from zero_shot import reuse_compilations
+from zero_shot import reuse_compilations, seeds_arg
 
 from amodjax.cli import evaluate, train
 
@@ -101,7 +101,7 @@ def plot(rows: list[dict], names: dict[str, str], path: Path) -> None:
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--seeds", type=int, default=3)
+    p.add_argument("--seeds", type=seeds_arg, default=3)
     p.add_argument("--episodes", type=int, default=16_000, help="training episodes per seed on 4x4 alone")
     p.add_argument("--multi-episodes", type=int, default=4_000, help="training episodes per seed on 4x4-10x10")
     p.add_argument("--multi-batch", type=int, default=4, help="episodes per update on 4x4-10x10 (one per city)")

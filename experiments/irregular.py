@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 from service_area import ROOT, sweep, train_run, write_results
 from zero_shot import gain as pct
-from zero_shot import spread
+from zero_shot import seeds_arg, spread
 
 CITY = "metro8x8[18-21,26-29,34-37,54-55,62-63;knn=3]"
 
@@ -50,7 +50,7 @@ def rows_of(features: str, baselines: dict, runs: dict[str, list[dict]]) -> list
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--seeds", type=int, default=3)
+    p.add_argument("--seeds", type=seeds_arg, default=3)
     p.add_argument("--episodes", type=int, default=16_000, help="training episodes per seed")
     p.add_argument("--features", nargs="+", default=["paper", "scale_free"], choices=["paper", "scale_free"])
     p.add_argument("--runs", type=Path, default=ROOT / "runs" / "irregular")

@@ -26,7 +26,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-from zero_shot import EVAL_EPISODES, WITHIN_PCT, evaluate_on, reuse_compilations, spread
+from zero_shot import EVAL_EPISODES, WITHIN_PCT, evaluate_on, reuse_compilations, seeds_arg, spread
 from zero_shot import gain as pct
 
 from amodjax.cli import train
@@ -51,7 +51,7 @@ def train_on(cities: list[str], out: Path, args) -> Path:
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--data-dir", type=Path, default=ROOT.parent / "shared" / "data")
-    p.add_argument("--seeds", type=int, default=3)
+    p.add_argument("--seeds", type=seeds_arg, default=3)
     p.add_argument("--episodes", type=int, default=8_000, help="training episodes per seed (each run)")
     p.add_argument("--batch", type=int, default=4, help="episodes per update, nine-city runs (divides --episodes)")
     p.add_argument("--features", default="scale-free", choices=["paper", "scale-free"])

@@ -31,6 +31,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from zero_shot import seeds_arg
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -141,7 +142,7 @@ def markdown(rows: list[dict], bracket: dict) -> str:
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--data-dir", type=Path, default=ROOT.parent / "shared" / "data")
-    p.add_argument("--seeds", type=int, default=3)
+    p.add_argument("--seeds", type=seeds_arg, default=3)
     p.add_argument("--cities", nargs="+", default=list(CITIES))
     p.add_argument("--runs", type=Path, default=ROOT / "runs" / "paper", help="where the checkpoints go")
     p.add_argument("--report-only", action="store_true", help="no training or evaluation: rebuild the summary")

@@ -30,7 +30,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-from zero_shot import EVAL_EPISODES, EVAL_SEED, WITHIN_PCT, reuse_compilations, spread
+from zero_shot import EVAL_EPISODES, EVAL_SEED, WITHIN_PCT, reuse_compilations, seeds_arg, spread
 from zero_shot import gain as pct
 
 from amodjax.cli import evaluate, train
@@ -108,7 +108,7 @@ def report(features: str, baselines: dict, runs: dict[str, list[dict]], seeds: i
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--seeds", type=int, default=3)
+    p.add_argument("--seeds", type=seeds_arg, default=3)
     p.add_argument("--episodes", type=int, default=16_000, help="training episodes per seed on the inner 4x4")
     p.add_argument("--full-episodes", type=int, default=4_000, help="training episodes per seed on the 8x8")
     p.add_argument("--features", nargs="+", default=["paper", "scale_free"], choices=["paper", "scale_free"])

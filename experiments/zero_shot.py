@@ -48,6 +48,15 @@ def train_city(city: str, features: str, args, runs: Path) -> Path:
     return out
 
 
+def seeds_arg(text: str) -> int:
+    """``--seeds``: at least 2, since the tables give the spread over training seeds (and train.py
+    writes a run of several seeds as ``seed_<s>/``, where these scripts look for the checkpoints)."""
+    n = int(text)
+    if n < 2:
+        raise argparse.ArgumentTypeError(f"must be >= 2 (the tables report the spread over training seeds), got {n}")
+    return n
+
+
 def reuse_compilations(runs: Path) -> None:
     """XLA's persistent compilation cache in ``runs/xla_cache`` (unless ``$JAX_COMPILATION_CACHE_DIR``
     names one): an experiment's trainings mostly share their static shapes, and so do its re-runs."""
@@ -79,7 +88,7 @@ def spread(x: np.ndarray) -> str:
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--data-dir", type=Path, default=ROOT.parent / "shared" / "data")
-    p.add_argument("--seeds", type=int, default=3)
+    p.add_argument("--seeds", type=seeds_arg, default=3)
     p.add_argument("--episodes", type=int, default=16_000)
     p.add_argument("--features", nargs="+", default=["paper", "scale_free"], choices=["paper", "scale_free"])
     p.add_argument("--runs", type=Path, default=ROOT / "runs" / "zero_shot")
