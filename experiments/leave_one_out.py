@@ -64,7 +64,8 @@ def main() -> None:
     runs = {c: {"others": train_on([o for o in args.cities if o != c], args.runs / f"without_{c}", args),
                 "target": train_on([c], args.runs / f"only_{c}", args)} for c in args.cities}
     train_s = time.perf_counter() - t0
-    lines = ["| left out | ED reward | trained on the other nine vs ED | trained on it vs ED | nine-city vs "
+    others = "nine" if len(args.cities) == 10 else str(len(args.cities) - 1)
+    lines = [f"| left out | ED reward | trained on the other {others} vs ED | trained on it vs ED | {others}-city vs "
              "target-trained | above ED on every seed |", "|---|---|---|---|---|---|"]
     rows = []
     for c in args.cities:
@@ -83,7 +84,8 @@ def main() -> None:
         f"{args.features}, {args.seeds} seeds x {args.episodes} episodes, batch {args.batch}, round-robin over the "
         f"cities) vs trained on the left-out city alone ({args.episodes} episodes); {EVAL_EPISODES} held-out demand "
         "seeds, paired with ED; mean ± std over seeds.", "", *lines, "",
-        f"Nine-city policy within {WITHIN_PCT:g}% of the target-trained one on {within} of {len(rows)} cities; "
+        f"{others.capitalize()}-city policy within {WITHIN_PCT:g}% of the target-trained one on {within} of "
+        f"{len(rows)} cities; "
         f"above ED on every seed on {above} of {len(rows)}.",
         f"Runtime {runtime / 60:.1f} min ({train_s / 60:.1f} min training) on the 2-core CPU machine "
         "(`python experiments/leave_one_out.py`).", ""])
