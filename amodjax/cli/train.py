@@ -25,7 +25,9 @@ Model selection: every ``--val-every`` updates the policy's mean action is evalu
 validation demand seeds (disjoint from training and from the final evaluation), paired with ED;
 ``checkpoint_best`` is the best validated policy, and ``checkpoint:RUN_DIR`` loads it.
 ``--resume`` continues an interrupted run from its last checkpoint exactly as if it had not
-been interrupted (log, validations and best checkpoint included).
+been interrupted (log, validations and best checkpoint included).  ``--init CHECKPOINT`` starts
+from a trained policy's networks instead of random ones (fine-tuning, or a curriculum: a policy
+trained on a small city continued on larger ones); the run's checkpoints record where it started.
 
 Devices and hosts: an update's episodes are spread over every device JAX sees (``--devices``
 limits them) and, with ``--coordinator/--num-processes/--process-id`` (or ``JAX_*`` variables, or
@@ -100,6 +102,10 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="spread each update's episodes over this many JAX devices (default: all that JAX sees "
                         "if the batch splits evenly over them, else 1)")
     t.add_argument("--out", type=Path, default=Path("runs/a2c"), help="output directory")
+    t.add_argument("--init", type=Path, metavar="CHECKPOINT",
+                   help="start from this checkpoint's networks (fine-tuning; the optimiser starts afresh): a "
+                        "checkpoint file or a run directory (its best); a run of several seeds gives seed s its "
+                        "seed_<s>. The GCN's parameters fit any city; features must match")
     t.add_argument("--resume", action="store_true", help="continue from the last checkpoint(s) in OUT")
     t.add_argument("--overwrite", action="store_true", help="start afresh in an OUT that holds a run (deletes it)")
     t.add_argument("--max-updates", type=int,
@@ -167,6 +173,46 @@ def training_cities(args: argparse.Namespace) -> tuple[list[str], Scenario]:
         raise ValueError(f"--scenario lists a city twice: {names}")
     cities = [scenario_from_args(args, name) for name in names]
     return names, cities[0] if len(cities) == 1 else stack(cities)
+
+
+# Environment fields that set what the networks see: a policy only continues in an environment equal in these.
+OBSERVATION_FIELDS = ("features", "lookahead", "feature_scale")
+
+
+def init_checkpoints(init: Path, seeds: list[int]) -> list[Path]:
+    """The checkpoint each training seed starts from: ``init`` (a file, or a run directory's best) for
+    every seed, or, where ``init`` holds the runs of several seeds, seed ``s``'s own ``seed_<s>``."""
+    if init.is_dir() and not (init / checkpoint.BEST).exists() and any(init.glob("seed_*")):
+        missing = [s for s in seeds if not (init / f"seed_{s}").is_dir()]
+        if missing:
+            raise ValueError(f"--init {init} holds no run of seed {missing[0]} (no seed_{missing[0]}/): "
+                             "train the same seeds, or name one checkpoint for all")
+        init_dirs = [init / f"seed_{s}" for s in seeds]
+    else:
+        init_dirs = [init] * len(seeds)
+    try:
+        return [checkpoint.resolve(d) for d in init_dirs]
+    except FileNotFoundError as e:
+        raise ValueError(f"--init: {e}") from None
+
+
+def warm_start(state, paths: list[Path], config: A2CConfig, env: AMoDEnv):
+    """``state`` (leading axis: seeds) with seed ``i``'s networks from checkpoint ``paths[i]``; the
+    optimiser state, update counter and run key stay fresh.  ``ValueError`` naming the field where a
+    checkpoint's network or observation differs from this run's."""
+    seeded = []
+    for i, path in enumerate(paths):
+        meta = checkpoint.load_meta(path)
+        theirs = {"a2c.network": meta.get("a2c", {}).get("network"),
+                  **{f"env.{k}": meta.get("env", {}).get(k) for k in OBSERVATION_FIELDS}}
+        ours = {"a2c.network": config.network, **{f"env.{k}": getattr(env.config, k) for k in OBSERVATION_FIELDS}}
+        diff = [f"{k}: {theirs[k]!r} vs {ours[k]!r}" for k in ours if theirs[k] != ours[k]]
+        if diff:
+            raise ValueError(f"--init {path} was trained with another network or observation (checkpoint vs "
+                             f"now): {'; '.join(diff)}")
+        fresh = _seed_slice(state, i)
+        seeded.append(fresh.replace(params=checkpoint.load(path, fresh)[0].params))
+    return _stack(seeded)
 
 
 def _read_csv(path: Path, upto: int) -> list[dict]:
@@ -302,8 +348,9 @@ def prepare(args: argparse.Namespace) -> Run:
     env = AMoDEnv(env_config_from_args(args))
     out: Path = args.out
     dirs = [out] if len(seeds) == 1 else [out / f"seed_{s}" for s in seeds]
+    inits = None if args.init is None else init_checkpoints(args.init, seeds)
     base_meta = {"a2c": config.to_dict(), "env": env.config.to_dict(), "scenario": scenario_meta(args),
-                 "num_regions": scenario.num_regions,
+                 "num_regions": scenario.num_regions, "init": None if args.init is None else str(args.init),
                  "validation": {"every": val_every, "episodes": args.val_episodes, "seed": args.val_seed}}
     existing = [d / f for d in dict.fromkeys([out, *dirs]) for f in RUN_FILES if (d / f).exists()]
     if args.resume and args.overwrite:
@@ -315,6 +362,8 @@ def prepare(args: argparse.Namespace) -> Run:
     # initialised on this process alone (placed on the devices of the run once every process agrees)
     state = jax.jit(jax.vmap(agent.init, in_axes=(0, None)))(jnp.stack([jax.random.key(s) for s in seeds]),
                                                              scenario)
+    if inits is not None and not args.resume:  # a resumed run continues from its own checkpoints
+        state = warm_start(state, inits, config, env)
     run = Run(names, scenario, config, env, seeds, dirs, val_every, sharding, base_meta,
               [] if args.resume else existing, state, [[] for _ in seeds], [[] for _ in seeds],
               [{"reward": -np.inf, "gain_vs_ed_pct": -np.inf, "update": 0} for _ in seeds], [None for _ in seeds],
