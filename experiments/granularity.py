@@ -1,7 +1,8 @@
 """Granularity (paper Fig. 4 left): one continuous city at 4x4 .. 20x20; GCN policies trained on 4x4, or 4x4-10x10.
 
-    python experiments/granularity.py [--seeds 3] [--episodes 16000] [--multi-episodes 4000]
-                                      [--features scale-free] [--report-only]
+    python experiments/granularity.py [--seeds 3] [--episodes 16000] [--multi-episodes 2000]
+                                      [--multi-init single|none] [--features scale-free]
+                                      [--resume | --report-only]
 
 The city is the field city (:mod:`amodjax.cities.field`): the same demand field, fleet and
 geography discretised at every granularity ``g``.  Two A2C-GNN runs, seeds 0 .. K-1 each
@@ -10,13 +11,17 @@ geography discretised at every granularity ``g``.  Two A2C-GNN runs, seeds 0 .. 
 * trained on ``field4x4`` alone (``--episodes`` per seed, 2 per update as the default);
 * trained on ``field4x4 field6x6 field8x8 field10x10`` together (episodes round-robin over the
   four; ``--multi-episodes`` per seed, ``--multi-batch`` per update: fewer than the single run,
-  because every episode then costs a 100-region step; said in the table).
+  because every episode then costs a 100-region step; said in the table).  With
+  ``--multi-init single`` (the default) each seed starts from the same seed's 4x4 policy
+  (``train.py --init``: a curriculum, small city first); ``--multi-init none``: from scratch.
 
 Each seed's best validated checkpoint runs unchanged on ``field{g}x{g}`` for g = 4, 6, ..., 20
 (paired with ED on the same held-out demand seeds: 50 episodes up to 12x12, 16 above), and
 MPC-standard (perfect foresight, HiGHS) where it is fast enough (``--mpc-up-to``, 4 episodes).
 Writes ``experiments/results/granularity.{md,json,png}``: the reward relative to ED at every g
-and relative to MPC-standard where it ran.  Training runs go to ``runs/granularity/``.
+and relative to MPC-standard where it ran.  Training runs go to ``runs/granularity/``;
+``--resume`` continues runs an earlier invocation left unfinished (a finished one is only
+re-evaluated), ``--report-only`` evaluates the runs as they are.
 """
 
 from __future__ import annotations
@@ -29,6 +34,7 @@ from pathlib import Path
 import numpy as np
 from zero_shot import reuse_compilations, seeds_arg
 
+from amodjax.agents import checkpoint
 from amodjax.cli import evaluate, train
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -37,12 +43,13 @@ SINGLE, MULTI = ["field4x4"], ["field4x4", "field6x6", "field8x8", "field10x10"]
 EVAL_SEED = 1_000_000  # train.py's held-out evaluation demand seeds
 
 
-def train_run(name: str, cities: list[str], episodes: int, batch: int, args) -> Path:
+def train_run(name: str, cities: list[str], episodes: int, batch: int, args, init: Path | None = None) -> Path:
     out = args.runs / name
     if not args.report_only:
+        again = "--resume" if args.resume and (out / "seed_0" / checkpoint.LAST).exists() else "--overwrite"
         rc = train.main(["--scenario", *cities, "--solver", "pd", "--features", args.features,
                          "--episodes", str(episodes), "--seeds", str(args.seeds), "--batch", str(batch),
-                         "--out", str(out), "--overwrite", "--no-progress"])
+                         *(["--init", str(init)] if init else []), "--out", str(out), again, "--no-progress"])
         if rc != 0:
             raise SystemExit(f"training {name} failed with exit code {rc}")
     return out
@@ -103,26 +110,34 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--seeds", type=seeds_arg, default=3)
     p.add_argument("--episodes", type=int, default=16_000, help="training episodes per seed on 4x4 alone")
-    p.add_argument("--multi-episodes", type=int, default=4_000, help="training episodes per seed on 4x4-10x10")
+    p.add_argument("--multi-episodes", type=int, default=2_000, help="training episodes per seed on 4x4-10x10")
     p.add_argument("--multi-batch", type=int, default=4, help="episodes per update on 4x4-10x10 (one per city)")
+    p.add_argument("--multi-init", choices=["single", "none"], default="single",
+                   help="the 4x4-10x10 run starts from the 4x4 policy of the same seed (default) or from scratch")
     p.add_argument("--features", default="scale-free", choices=["paper", "scale-free"])
     p.add_argument("--granularities", type=int, nargs="+", default=list(range(4, 21, 2)))
     p.add_argument("--mpc-up-to", type=int, default=8, help="run MPC-standard up to this granularity")
     p.add_argument("--runs", type=Path, default=ROOT / "runs" / "granularity")
-    p.add_argument("--report-only", action="store_true")
+    again = p.add_mutually_exclusive_group()
+    again.add_argument("--resume", action="store_true", help="continue the runs an earlier invocation left")
+    again.add_argument("--report-only", action="store_true", help="evaluate the runs as they are")
     args = p.parse_args()
     reuse_compilations(args.runs)
     t0 = time.perf_counter()
-    runs = {"single": train_run("single_4x4", SINGLE, args.episodes, 2, args),  # the default batch
-            "multi": train_run("multi_4x4_10x10", MULTI, args.multi_episodes, args.multi_batch, args)}
+    single = train_run("single_4x4", SINGLE, args.episodes, 2, args)  # the default batch
+    start = single if args.multi_init == "single" else None
+    runs = {"single": single,
+            "multi": train_run(f"multi_4x4_10x10_from_{args.multi_init}", MULTI, args.multi_episodes,
+                               args.multi_batch, args, init=start)}
     train_s = time.perf_counter() - t0
     rows = []
     for g in args.granularities:
         rows.append(evaluate_at(g, runs, args))
         print(rows[-1], flush=True)
-    names = {"single": f"trained on 4x4 ({args.episodes} episodes)",
-             "multi": f"trained on 4x4-10x10 ({args.multi_episodes} episodes)"}
-    lines = ["| g | regions | episodes | trained on 4x4: vs ED | trained on 4x4-10x10: vs ED | "
+    multi = (f"4x4 policy then 4x4-10x10 ({args.multi_episodes} episodes)" if args.multi_init == "single"
+             else f"4x4-10x10 from scratch ({args.multi_episodes} episodes)")
+    names = {"single": f"trained on 4x4 ({args.episodes} episodes)", "multi": f"trained on {multi}"}
+    lines = [f"| g | regions | episodes | trained on 4x4: vs ED | trained on {multi}: vs ED | "
              "MPC-standard vs ED (4 episodes) | trained on 4x4, seed 0, vs MPC-standard (4 episodes) |",
              "|---|---|---|---|---|---|---|"]
     for r in rows:
@@ -141,7 +156,7 @@ def main() -> None:
         f"A2C-GNN on the field city at every granularity (features {args.features}, {args.seeds} training "
         f"seeds, mean ± std over seeds of the reward gain vs ED on held-out demand, paired).", "", *lines, "",
         f"Above ED at every granularity: trained on 4x4 {'yes' if above['single'] else 'no'}; "
-        f"trained on 4x4-10x10 {'yes' if above['multi'] else 'no'} (the issue's target).",
+        f"trained on {multi} {'yes' if above['multi'] else 'no'} (the issue's target).",
         f"Runtime {runtime / 60:.1f} min ({train_s / 60:.1f} min training) on the 2-core CPU machine.", ""])
     print("\n" + text)
     RESULTS.mkdir(parents=True, exist_ok=True)
