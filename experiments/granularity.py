@@ -1,7 +1,7 @@
 """Granularity (paper Fig. 4 left): one continuous city at 4x4 .. 20x20; GCN policies trained on 4x4, or 4x4-10x10.
 
     python experiments/granularity.py [--seeds 3] [--episodes 16000] [--multi-episodes 2000]
-                                      [--multi-init single|none] [--features scale-free]
+                                      [--multi-init single none] [--features scale-free]
                                       [--resume | --report-only]
 
 The city is the field city (:mod:`amodjax.cities.field`): the same demand field, fleet and
@@ -13,7 +13,7 @@ geography discretised at every granularity ``g``.  Two A2C-GNN runs, seeds 0 .. 
   four; ``--multi-episodes`` per seed, ``--multi-batch`` per update: fewer than the single run,
   because every episode then costs a 100-region step; said in the table).  With
   ``--multi-init single`` (the default) each seed starts from the same seed's 4x4 policy
-  (``train.py --init``: a curriculum, small city first); ``--multi-init none``: from scratch.
+  (``train.py --init``: a curriculum, small city first); ``none``: from scratch; both: two runs.
 
 Each seed's best validated checkpoint runs unchanged on ``field{g}x{g}`` for g = 4, 6, ..., 20
 (paired with ED on the same held-out demand seeds: 50 episodes up to 12x12, 16 above), and
@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 from pathlib import Path
 
@@ -80,6 +81,10 @@ def evaluate_at(g: int, runs: dict[str, Path], args) -> dict:
     return result
 
 
+def _yes(ok: bool) -> str:
+    return "yes" if ok else "no"
+
+
 def pct(x, ref) -> np.ndarray:
     return 100 * (np.asarray(x, float) - ref) / abs(ref)
 
@@ -112,8 +117,8 @@ def main() -> None:
     p.add_argument("--episodes", type=int, default=16_000, help="training episodes per seed on 4x4 alone")
     p.add_argument("--multi-episodes", type=int, default=2_000, help="training episodes per seed on 4x4-10x10")
     p.add_argument("--multi-batch", type=int, default=4, help="episodes per update on 4x4-10x10 (one per city)")
-    p.add_argument("--multi-init", choices=["single", "none"], default="single",
-                   help="the 4x4-10x10 run starts from the 4x4 policy of the same seed (default) or from scratch")
+    p.add_argument("--multi-init", nargs="+", choices=["single", "none"], default=["single"],
+                   help="4x4-10x10 runs: from the 4x4 policy of the same seed (single) and/or from scratch (none)")
     p.add_argument("--features", default="scale-free", choices=["paper", "scale-free"])
     p.add_argument("--granularities", type=int, nargs="+", default=list(range(4, 21, 2)))
     p.add_argument("--mpc-up-to", type=int, default=8, help="run MPC-standard up to this granularity")
@@ -124,44 +129,53 @@ def main() -> None:
     args = p.parse_args()
     reuse_compilations(args.runs)
     t0 = time.perf_counter()
-    single = train_run("single_4x4", SINGLE, args.episodes, 2, args)  # the default batch
-    start = single if args.multi_init == "single" else None
-    runs = {"single": single,
-            "multi": train_run(f"multi_4x4_10x10_from_{args.multi_init}", MULTI, args.multi_episodes,
-                               args.multi_batch, args, init=start)}
-    train_s = time.perf_counter() - t0
+    runs = {"single": train_run("single_4x4", SINGLE, args.episodes, 2, args)}  # the default batch
+    for init in args.multi_init:
+        start = runs["single"] if init == "single" else None
+        runs[f"multi_from_{init}"] = train_run(f"multi_4x4_10x10_from_{init}", MULTI, args.multi_episodes,
+                                               args.multi_batch, args, init=start)
+    t1 = time.perf_counter()
+    # the runs' own training wall time (a run resumed or reused here was trained by an earlier invocation)
+    train_s = sum(json.loads((run / "summary.json").read_text())["wall_s"] for run in runs.values())
     rows = []
     for g in args.granularities:
         rows.append(evaluate_at(g, runs, args))
         print(rows[-1], flush=True)
-    multi = (f"4x4 policy then 4x4-10x10 ({args.multi_episodes} episodes)" if args.multi_init == "single"
-             else f"4x4-10x10 from scratch ({args.multi_episodes} episodes)")
-    names = {"single": f"trained on 4x4 ({args.episodes} episodes)", "multi": f"trained on {multi}"}
-    lines = [f"| g | regions | episodes | trained on 4x4: vs ED | trained on {multi}: vs ED | "
+    names = {"single": f"trained on 4x4 ({args.episodes} episodes)",
+             "multi_from_single": f"4x4 policy, then trained on 4x4-10x10 ({args.multi_episodes} episodes)",
+             "multi_from_none": f"trained on 4x4-10x10 from scratch ({args.multi_episodes} episodes)"}
+    names = {key: names[key] for key in runs}
+    lines = [f"| g | regions | episodes | {' | '.join(f'{label}: vs ED' for label in names.values())} | "
              "MPC-standard vs ED (4 episodes) | trained on 4x4, seed 0, vs MPC-standard (4 episodes) |",
-             "|---|---|---|---|---|---|---|"]
+             "|---|---|---|" + "---|" * (len(names) + 2)]
     for r in rows:
         cells = []
-        for key in ("single", "multi"):
+        for key in names:
             gains = pct(r[key], r["ed"])
             cells.append(f"{gains.mean():+.2f}% ± {gains.std(ddof=1):.2f}" if gains.size > 1 else f"{gains[0]:+.2f}%")
         mpc = r.get("mpc_4_episodes")
         mpc_cells = ([f"{pct(mpc['mpc'], mpc['ed']):+.2f}%", f"{pct(mpc['single_seed_0'], mpc['mpc']):+.2f}%"]
                      if mpc else ["not run", "-"])
-        lines.append(f"| {r['g']} | {r['g'] ** 2} | {r['episodes']} | {cells[0]} | {cells[1]} | "
+        lines.append(f"| {r['g']} | {r['g'] ** 2} | {r['episodes']} | {' | '.join(cells)} | "
                      f"{' | '.join(mpc_cells)} |")
-    above = {key: all(pct(r[key], r["ed"]).mean() > 0 for r in rows) for key in ("single", "multi")}
-    runtime = time.perf_counter() - t0
+    above = [f"{label}: {_yes(all(pct(r[key], r['ed']).mean() > 0 for r in rows))} "
+             f"(every seed: {_yes(all((pct(r[key], r['ed']) > 0).all() for r in rows))})"
+             for key, label in names.items()]
+    eval_s = time.perf_counter() - t1
     text = "\n".join([
         f"A2C-GNN on the field city at every granularity (features {args.features}, {args.seeds} training "
-        f"seeds, mean ± std over seeds of the reward gain vs ED on held-out demand, paired).", "", *lines, "",
-        f"Above ED at every granularity: trained on 4x4 {'yes' if above['single'] else 'no'}; "
-        f"trained on {multi} {'yes' if above['multi'] else 'no'} (the issue's target).",
-        f"Runtime {runtime / 60:.1f} min ({train_s / 60:.1f} min training) on the 2-core CPU machine.", ""])
+        f"seeds, mean ± std over seeds of the reward gain vs ED on held-out demand, paired).", "",
+        f"`python experiments/granularity.py {' '.join(sys.argv[1:])}`", "", *lines, "",
+        "Above ED at every granularity, mean over seeds (the issue's target is for a policy trained on "
+        f"4x4-10x10): {'; '.join(above)}.",
+        f"Runtime on the 2-core CPU machine: training {train_s / 60:.1f} min (the runs' wall time), evaluation "
+        f"{eval_s / 60:.1f} min, this invocation {(time.perf_counter() - t0) / 60:.1f} min"
+        f"{' (--resume: runs trained earlier were re-evaluated, not retrained)' if args.resume else ''}.", ""])
     print("\n" + text)
     RESULTS.mkdir(parents=True, exist_ok=True)
     (RESULTS / "granularity.md").write_text(text)
-    doc = {"rows": rows, "args": {k: str(v) for k, v in vars(args).items()}, "runtime_s": runtime}
+    doc = {"rows": rows, "args": {k: str(v) for k, v in vars(args).items()}, "training_s": train_s,
+           "evaluation_s": eval_s}
     (RESULTS / "granularity.json").write_text(json.dumps(doc, indent=2))
     plot(rows, names, RESULTS / "granularity.png")
 
