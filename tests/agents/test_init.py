@@ -76,3 +76,9 @@ def test_a_missing_init_checkpoint_is_named(tmp_path, capsys):
     rc = train.main(["--scenario", "grid2x2", *BASE, "--init", str(tmp_path / "nowhere"),
                      "--out", str(tmp_path / "ft")])
     assert rc == 2 and "--init: no checkpoint at" in capsys.readouterr().err
+
+
+def test_resume_refuses_a_run_with_another_start(source, capsys):
+    rc = train.main(["--scenario", "grid2x2", *BASE, "--seeds", "2", "--init", str(source / "seed_0"),
+                     "--out", str(source), "--resume"])
+    assert rc == 2 and f"init: None vs '{source / 'seed_0'}'" in capsys.readouterr().err
