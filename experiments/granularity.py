@@ -5,7 +5,7 @@
                                       [--resume | --report-only]
 
 The city is the field city (:mod:`amodjax.cities.field`): the same demand field, fleet and
-geography discretised at every granularity ``g``.  Two A2C-GNN runs, seeds 0 .. K-1 each
+geography discretised at every granularity ``g``.  A2C-GNN runs, seeds 0 .. K-1 each
 (``train.py --seeds K``, the default settings, the exact ``pd`` solver):
 
 * trained on ``field4x4`` alone (``--episodes`` per seed, 2 per update as the default);
