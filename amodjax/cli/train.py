@@ -203,10 +203,10 @@ def warm_start(state, paths: list[Path], config: A2CConfig, env: AMoDEnv):
     seeded = []
     for i, path in enumerate(paths):
         meta = checkpoint.load_meta(path)
-        theirs = {"a2c.network": meta.get("a2c", {}).get("network"),
-                  **{f"env.{k}": meta.get("env", {}).get(k) for k in OBSERVATION_FIELDS}}
-        ours = {"a2c.network": config.network, **{f"env.{k}": getattr(env.config, k) for k in OBSERVATION_FIELDS}}
-        diff = [f"{k}: {theirs[k]!r} vs {ours[k]!r}" for k in ours if theirs[k] != ours[k]]
+        theirs = {"a2c": {"network": meta.get("a2c", {}).get("network")},
+                  "env": {k: meta.get("env", {}).get(k) for k in OBSERVATION_FIELDS}}
+        ours = {"a2c": {"network": config.network}, "env": {k: getattr(env.config, k) for k in OBSERVATION_FIELDS}}
+        diff = differences(theirs, ours)
         if diff:
             raise ValueError(f"--init {path} was trained with another network or observation (checkpoint vs "
                              f"now): {'; '.join(diff)}")
