@@ -306,6 +306,24 @@ def to_numpy(scenario: Scenario) -> dict[str, np.ndarray]:
     return {k: np.asarray(v) for k, v in vars(scenario).items() if isinstance(v, jax.Array)}
 
 
+def demand_profile(scenario: Scenario) -> dict[str, float]:
+    """How lopsided one (unbatched) city's demand is, over the episode's ``steps`` (expected rates).
+
+    ``imbalance``: ``sum_i |out_i - in_i| / (2 sum_i out_i)``, the share of requested trips that
+    would have to be driven back empty to keep every region's count of vehicles where it started
+    (0: every region receives as many trips as it sends; 1: no region does).  ``max_revenue_share``:
+    the largest region's expected revenue over the mean region's, the largest value the
+    scale-free revenue feature takes when summed over the episode.  A policy trained on a city
+    sees only that city's range of both.
+    """
+    real = np.asarray(scenario.node_mask)
+    rate = np.asarray(scenario.demand_rate)[: scenario.steps][:, real][:, :, real].sum(0)
+    out, arriving = rate.sum(1), rate.sum(0)
+    revenue = np.asarray(scenario.expected_revenue)[: scenario.steps, real].sum(0)
+    return {"imbalance": float(np.abs(out - arriving).sum() / max(2 * out.sum(), 1e-30)),
+            "max_revenue_share": float(revenue.max() / max(revenue.mean(), 1e-30))}
+
+
 def _host_fields(s: Scenario) -> dict:
     d = to_numpy(s)
     return dict(

@@ -13,7 +13,16 @@ from amodjax.cities.city_json import city_arrays, load_city, read_json
 from amodjax.cities.presets import PRESETS, preset
 from amodjax.cities.synthetic import grid_city
 from amodjax.core import scenario as scenario_module
-from amodjax.core.scenario import ScenarioError, grid_adjacency, pad, select_regions, stack, to_numpy
+from amodjax.core.scenario import (
+    ScenarioError,
+    demand_profile,
+    grid_adjacency,
+    make_scenario,
+    pad,
+    select_regions,
+    stack,
+    to_numpy,
+)
 
 GOLDEN = {
     "nyc4_noreb": ("scenario_nyc4x4_reconstructed.json", (0.5, 7, 3, 0.5, 60)),
@@ -158,6 +167,32 @@ def test_pad_and_stack_masks_extra_regions(nyc4):
     assert np.asarray(both.node_mask).sum(1).tolist() == [16, 3]
     with pytest.raises(ScenarioError, match="pad"):
         pad(nyc4, 4)
+
+
+def _three_regions(rate_ij, steps=2, extra_late=0.0):
+    """Three regions; ``rate_ij`` (3, 3) requests per step for ``steps`` steps, then ``extra_late`` 0 -> 1."""
+    h = steps + 1
+    rate = np.broadcast_to(np.asarray(rate_ij, float), (h, 3, 3)).copy()
+    rate[steps:] = 0.0
+    rate[steps:, 0, 1] = extra_late  # beyond the episode: must not count
+    price = np.where(rate > 0, 10.0, 0.0)
+    price[:, 2, :] *= 3  # region 2's trips pay three times as much
+    trip = np.where(rate > 0, 1, 0).astype(np.int32)
+    return make_scenario(rate, price, trip, np.ones((3, 3), np.int32) - np.eye(3, dtype=np.int32),
+                         np.array([5, 5, 5]), 0.5, steps)
+
+
+def test_demand_profile_measures_imbalance_and_the_revenue_range_over_the_episode():
+    balanced = _three_regions([[0, 1, 0], [0, 0, 1], [1, 0, 0]], extra_late=50.0)  # a cycle: in = out
+    one_way = _three_regions([[0, 2, 0], [0, 0, 0], [0, 0, 0]])  # every trip 0 -> 1
+    half = _three_regions([[0, 2, 0], [1, 0, 0], [0, 0, 0]])  # 3 trips, one not matched by a return
+    assert demand_profile(balanced)["imbalance"] == pytest.approx(0.0)
+    assert demand_profile(one_way)["imbalance"] == pytest.approx(1.0)
+    assert demand_profile(half)["imbalance"] == pytest.approx(1 / 3)
+    # revenue per region 10, 10, 30 per step: the largest over the mean is 30 / (50 / 3)
+    assert demand_profile(balanced)["max_revenue_share"] == pytest.approx(1.8)
+    padded = pad(half, 5)  # padding regions are not regions of the city
+    assert demand_profile(padded) == pytest.approx(demand_profile(half))
 
 
 def test_prices_equal_in_float32_tie_so_padding_stacking_and_selecting_keep_the_matching_order():
