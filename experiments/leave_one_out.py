@@ -3,7 +3,7 @@
     python experiments/leave_one_out.py [--data-dir ../shared/data] [--seeds 3] [--episodes 8000]
                                         [--batch 4] [--features scale-free] [--report-only]
 
-The ten real cities are the calibrated presets with public data (``CITIES``; the NYC 4x4
+The ten real cities are the calibrated presets with public data (``zero_shot.REAL_CITIES``; the NYC 4x4
 stand-in is left out, being a reconstruction).  For each city C, A2C-GNN is trained on the other
 nine at once (``train.py --scenario ...``: padded to 18 regions and stacked, episodes round-robin
 over the cities, ``--batch`` per update) with seeds 0 .. K-1, and on C alone (the reference:
@@ -27,15 +27,13 @@ import time
 from pathlib import Path
 
 import numpy as np
-from zero_shot import EVAL_EPISODES, WITHIN_PCT, evaluate_on, reuse_compilations, seeds_arg, spread
+from zero_shot import EVAL_EPISODES, REAL_CITIES, WITHIN_PCT, evaluate_on, reuse_compilations, seeds_arg, spread
 from zero_shot import gain as pct
 
 from amodjax.cli import train
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "experiments" / "results"
-CITIES = ("chicago", "nyc_brooklyn", "nyc_man_north", "nyc_man_south", "rome", "san_francisco",
-          "shenzhen_baoan", "shenzhen_downtown_east", "shenzhen_downtown_west", "washington_dc")
 
 
 def train_on(cities: list[str], out: Path, args) -> Path:
@@ -88,7 +86,7 @@ def main() -> None:
     p.add_argument("--episodes", type=int, default=8_000, help="training episodes per seed (each run)")
     p.add_argument("--batch", type=int, default=4, help="episodes per update, nine-city runs (divides --episodes)")
     p.add_argument("--features", default="scale-free", choices=["paper", "scale-free"])
-    p.add_argument("--cities", nargs="+", default=list(CITIES), help="the cities (default: the ten)")
+    p.add_argument("--cities", nargs="+", default=list(REAL_CITIES), help="the cities (default: the ten)")
     p.add_argument("--runs", type=Path, default=ROOT / "runs" / "leave_one_out")
     p.add_argument("--report-only", action="store_true", help="evaluate the runs already trained")
     args = p.parse_args()

@@ -1,10 +1,10 @@
 """Inter-city zero-shot transfer (paper Tables I-II, last row): a GCN policy trained on one city, run on another.
 
     python experiments/zero_shot.py [--seeds 3] [--episodes 16000] [--data-dir ../shared/data]
-                                    [--features paper scale_free] [--report-only]
+                                    [--features paper scale_free] [--pairs A:B ...] [--report-only]
 
-For each pair of cities (both directions): nyc_brooklyn <-> shenzhen_downtown_west (two real
-cities) and the NYC 4x4 stand-in <-> grid4x4 (a real and a synthetic city), A2C-GNN is trained
+For each pair of cities (both directions; default: nyc_brooklyn <-> shenzhen_downtown_west, two
+real cities, and the NYC 4x4 stand-in <-> grid4x4, a real and a synthetic city), A2C-GNN is trained
 on each city with seeds 0 .. K-1 (``train.py --seeds K``, the default settings) and each seed's
 best validated checkpoint is evaluated, unchanged, on the other city: 50 held-out demand seeds
 (train.py's final-evaluation seeds), paired with ED and with the policies trained on that city.
@@ -15,8 +15,11 @@ Writes ``experiments/results/zero_shot.md`` and ``.json``: per direction and fea
 reward gain vs ED of the transferred and of the target-trained policy (mean ± std over seeds),
 the transferred policy's reward relative to the target-trained one (mean over seeds), and whether
 issue 9's target is met: the transferred policy above ED on every seed, and, between the two real
-cities, within 3% of the target-trained policy (for the synthetic pair the gap is reported only).
-Training runs go to ``runs/zero_shot/`` (``--report-only`` re-evaluates what is there).
+cities, within 3% of the target-trained policy (for other pairs the gap is reported only).  A second
+table gives each city's demand profile (``amodjax.core.scenario.demand_profile``): how imbalanced its
+demand is and the range of its revenue feature, which a policy trained on another city never saw.
+Other ``--pairs`` write ``zero_shot_<a>-<b>....md`` and ``.json`` instead.  Training runs go to
+``runs/zero_shot/`` (``--report-only`` re-evaluates what is there).
 """
 
 from __future__ import annotations
@@ -30,12 +33,16 @@ from pathlib import Path
 import jax
 import numpy as np
 
+from amodjax.cities import load_scenario
 from amodjax.cli import evaluate, train
+from amodjax.core.scenario import demand_profile
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "experiments" / "results"
 PAIRS = [("nyc_brooklyn", "shenzhen_downtown_west"), ("nyc4x4", "grid4x4")]
-REAL_PAIRS = {("nyc_brooklyn", "shenzhen_downtown_west")}  # grid4x4 is synthetic, nyc4x4 a reconstruction
+# the calibrated presets with public data (nyc4x4 is a reconstruction; grid4x4 and the like are synthetic)
+REAL_CITIES = ("chicago", "nyc_brooklyn", "nyc_man_north", "nyc_man_south", "rome", "san_francisco",
+               "shenzhen_baoan", "shenzhen_downtown_east", "shenzhen_downtown_west", "washington_dc")
 EVAL_SEED, EVAL_EPISODES = 1_000_000, 50  # train.py's held-out evaluation demand seeds
 WITHIN_PCT = 3.0  # issue 9: zero-shot within 3% of the policy trained on the target
 
@@ -80,6 +87,22 @@ def evaluate_on(target: str, runs: dict[str, Path], seeds: int, data_dir: Path, 
     return {"ed": rewards["ed"], **by_run}
 
 
+def pair_arg(text: str) -> tuple[str, str]:
+    """``--pairs``: ``A:B``, two different cities."""
+    a, sep, b = text.partition(":")
+    if not sep or not a or not b or a == b:
+        raise argparse.ArgumentTypeError(f"write a pair of two different cities as A:B, got {text!r}")
+    return a, b
+
+
+def profile_table(cities, data_dir: Path) -> tuple[list[str], dict]:
+    """Markdown rows and a JSON record of each city's ``demand_profile``."""
+    profiles = {c: demand_profile(load_scenario(c, data_dir=data_dir)) for c in cities}
+    rows = [f"| {c} | {'yes' if c in REAL_CITIES else 'no'} | {p['imbalance']:.2f} | {p['max_revenue_share']:.2f} |"
+            for c, p in profiles.items()]
+    return rows, profiles
+
+
 def gain(rewards, ed: float) -> np.ndarray:
     return 100 * (np.asarray(rewards) - ed) / abs(ed)
 
@@ -94,22 +117,28 @@ def main() -> None:
     p.add_argument("--seeds", type=seeds_arg, default=3)
     p.add_argument("--episodes", type=int, default=16_000)
     p.add_argument("--features", nargs="+", default=["paper", "scale_free"], choices=["paper", "scale_free"])
+    p.add_argument("--pairs", nargs="+", type=pair_arg, default=PAIRS, metavar="A:B",
+                   help="pairs of cities, each run both ways (default: %(default)s)")
     p.add_argument("--runs", type=Path, default=ROOT / "runs" / "zero_shot")
     p.add_argument("--report-only", action="store_true", help="evaluate the runs already in --runs")
     args = p.parse_args()
+    pairs = [tuple(pair) for pair in args.pairs]
     reuse_compilations(args.runs)
     t0 = time.perf_counter()
-    rows, records = [], []
+    rows, records, trained_runs = [], [], {}  # (features, city) -> run directory: a city in two pairs trains once
     for features in args.features:
-        for a, b in PAIRS:
-            runs = {city: train_city(city, features, args, args.runs) for city in (a, b)}
+        for a, b in pairs:
+            for city in (a, b):
+                if (features, city) not in trained_runs:
+                    trained_runs[features, city] = train_city(city, features, args, args.runs)
+            runs = {city: trained_runs[features, city] for city in (a, b)}
             for source, target in ((a, b), (b, a)):
                 r = evaluate_on(target, runs, args.seeds, args.data_dir, args.runs / features / f"on_{target}.json")
                 transferred, trained = gain(r[source], r["ed"]), gain(r[target], r["ed"])
                 vs_target = float(100 * (np.mean(r[source]) - np.mean(r[target])) / abs(np.mean(r[target])))
                 # issue 9: above ED on every pair; within 3% of the target-trained policy between two real cities
                 above = bool(np.all(np.asarray(r[source]) > r["ed"]))  # (bool(): JSON-able)
-                real = (a, b) in REAL_PAIRS
+                real = a in REAL_CITIES and b in REAL_CITIES
                 within = vs_target >= -WITHIN_PCT
                 ok = above and (within or not real)
                 records.append({"features": features, "source": source, "target": target, "ed_reward": r["ed"],
@@ -117,11 +146,15 @@ def main() -> None:
                                 "transferred_vs_target_pct": vs_target, "above_ed_every_seed": above,
                                 "real_pair": real, "within_pct": within, "target_met": ok})
                 rows.append(f"| {features} | {source} -> {target} | {spread(transferred)} | {spread(trained)} | "
-                            f"{vs_target:+.2f}%{'' if real else ' (not a target: synthetic pair)'} | "
+                            f"{vs_target:+.2f}%{'' if real else ' (not a target: not two real cities)'} | "
                             f"{'yes' if above else 'no'} | {'yes' if ok else 'no'} |")
                 print(rows[-1], flush=True)
+    cities = list(dict.fromkeys(c for pair in pairs for c in pair))
+    profile_rows, profiles = profile_table(cities, args.data_dir)
     runtime = time.perf_counter() - t0
+    train_s = sum(json.loads((run / "summary.json").read_text())["wall_s"] for run in trained_runs.values())
     options = "" if args.seeds == 3 and args.episodes == 16_000 else f" --seeds {args.seeds} --episodes {args.episodes}"
+    options += "" if pairs == PAIRS else " --pairs " + " ".join(f"{a}:{b}" for a, b in pairs)
     options += " --report-only" if args.report_only else ""
     table = "\n".join([
         f"Zero-shot transfer of A2C-GNN ({args.seeds} training seeds x {args.episodes} episodes per city; "
@@ -133,14 +166,23 @@ def main() -> None:
         f"Targets (issue 9): the transferred policy above ED on every seed, on every pair; between two real "
         f"cities also within {WITHIN_PCT:.0f}% of the policy trained on the target. "
         f"Met on {sum(r['target_met'] for r in records)} of {len(records)} directions.", "",
+        "The cities' demand (expected rates over an episode): imbalance = the share of requested trips that would "
+        "have to be driven back empty to keep every region's vehicles where they started, sum |out - in| / "
+        "(2 sum out); revenue share = the largest region's expected revenue over the mean region's (the largest "
+        "scale-free revenue feature, summed over the episode).", "",
+        "| city | real | demand imbalance | largest region's revenue / mean |", "|---|---|---|---|",
+        *profile_rows, "",
         f"Runtime {runtime / 60:.1f} min (`python experiments/zero_shot.py{options}`"
-        f"{': evaluation of the runs already trained' if args.report_only else ''}).",
+        + (f": evaluation of the runs already trained, whose training took {train_s / 60:.1f} min, their "
+           "`summary.json` wall_s)." if args.report_only else ")."),
         ""])
     print("\n" + table)
     RESULTS.mkdir(parents=True, exist_ok=True)
-    (RESULTS / "zero_shot.md").write_text(table)
-    (RESULTS / "zero_shot.json").write_text(json.dumps({"seeds": args.seeds, "episodes": args.episodes,
-                                                        "runtime_s": runtime, "results": records}, indent=2))
+    name = "zero_shot" if pairs == PAIRS else "zero_shot_" + "_".join(f"{a}-{b}" for a, b in pairs)
+    (RESULTS / f"{name}.md").write_text(table)
+    (RESULTS / f"{name}.json").write_text(json.dumps({"seeds": args.seeds, "episodes": args.episodes,
+                                                      "runtime_s": runtime, "results": records,
+                                                      "demand_profiles": profiles}, indent=2))
 
 
 if __name__ == "__main__":

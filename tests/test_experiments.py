@@ -22,6 +22,14 @@ def test_one_training_seed_is_refused_with_the_reason(script):
     assert "--seeds: must be >= 2" in run.stderr
 
 
+@pytest.mark.parametrize("pair", ["nyc_brooklyn", "nyc_brooklyn:", "chicago:chicago"])
+def test_zero_shot_refuses_a_pair_that_is_not_two_cities(pair):
+    run = subprocess.run([sys.executable, str(EXPERIMENTS / "zero_shot.py"), "--pairs", pair],
+                         capture_output=True, text=True, timeout=300)
+    assert run.returncode == 2
+    assert "write a pair of two different cities as A:B" in run.stderr
+
+
 def test_leave_one_out_report_counts_the_targets_and_says_what_its_runtime_covers(monkeypatch):
     """The rows of ``leave_one_out.city_row`` and the table and summary ``leave_one_out.report`` makes of them."""
     monkeypatch.syspath_prepend(str(EXPERIMENTS))
