@@ -16,11 +16,12 @@ on scales a policy never saw.
 
 The budget.  A nine-city policy needs many updates: at 8,000 episodes (2,000 updates) it stayed at
 ED's level on the cities it trained on and on the one left out; at 32,000 it is above ED on both
-(``benchmarks/RESULTS.md``, "Leave-one-out").  That is ~4 minutes per left-out city on the 2-core
-machine, so the default leaves out four cities, chosen before the runs: the three of the zero-shot
-pairs (nyc_brooklyn, shenzhen_downtown_west, chicago) and the smallest fleet (rome, 78 vehicles,
-where features free of the fleet's scale matter most).  ``--left-out all`` runs the ten (~65 min).
-Two host devices share each update's episodes (``XLA_FLAGS``, unless set already).
+(``benchmarks/RESULTS.md`` §7).  With the target-trained runs that is ~5.3 minutes per left-out city
+on the 2-core machine, so the default leaves out four cities, chosen before the runs: the three of
+the zero-shot pairs (nyc_brooklyn, shenzhen_downtown_west, chicago) and the smallest fleet (rome, 78
+vehicles, where features free of the fleet's scale matter most): 21.1 min on 2026-12-18.
+``--left-out all`` runs the ten (~55 min).  Two host devices share each update's episodes
+(``XLA_FLAGS``, unless set already).
 
 Writes ``experiments/results/leave_one_out.{md,json}``: per left-out city its demand imbalance, the
 gain vs ED of the nine-city policy and of the target-trained one (mean ± std over seeds) and their
