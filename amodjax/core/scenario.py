@@ -311,11 +311,14 @@ def demand_profile(scenario: Scenario) -> dict[str, float]:
 
     ``imbalance``: ``sum_i |out_i - in_i| / (2 sum_i out_i)``, the share of requested trips that
     would have to be driven back empty to keep every region's count of vehicles where it started
-    (0: every region receives as many trips as it sends; 1: no region does).  ``max_revenue_share``:
-    the largest region's expected revenue over the mean region's, the largest value the
-    scale-free revenue feature takes when summed over the episode.  A policy trained on a city
-    sees only that city's range of both.
+    (0: every region receives as many trips as it sends; 1: every trip leaves a region that receives
+    none).  ``max_revenue_share``: the largest region's expected revenue over the episode over the
+    mean region's (close to the episode average of the largest scale-free revenue feature).  A
+    policy trained on a city sees only that city's range of both.  Raises :class:`ScenarioError`
+    for stacked cities (take one with :func:`city`).
     """
+    if np.ndim(scenario.node_mask) != 1:
+        raise ScenarioError("demand_profile takes one city, not a stack of them: take one with city(stacked, i)")
     real = np.asarray(scenario.node_mask)
     rate = np.asarray(scenario.demand_rate)[: scenario.steps][:, real][:, :, real].sum(0)
     out, arriving = rate.sum(1), rate.sum(0)

@@ -193,6 +193,8 @@ def test_demand_profile_measures_imbalance_and_the_revenue_range_over_the_episod
     assert demand_profile(balanced)["max_revenue_share"] == pytest.approx(1.8)
     padded = pad(half, 5)  # padding regions are not regions of the city
     assert demand_profile(padded) == pytest.approx(demand_profile(half))
+    with pytest.raises(ScenarioError, match="one city, not a stack"):
+        demand_profile(stack([half, one_way]))
 
 
 def test_prices_equal_in_float32_tie_so_padding_stacking_and_selecting_keep_the_matching_order():
