@@ -15,13 +15,13 @@ cities' fleets range from 78 to 2,716 vehicles, which the paper's absolute count
 on scales a policy never saw.
 
 The budget.  A nine-city policy needs many updates: at 8,000 episodes (2,000 updates) it stayed at
-ED's level on the cities it trained on and on the one left out; at 32,000 it is above ED on both
-(``benchmarks/RESULTS.md`` §7).  With the target-trained runs that is ~5.3 minutes per left-out city
-on the 2-core machine, so the default leaves out four cities, chosen before the runs: the three of
-the zero-shot pairs (nyc_brooklyn, shenzhen_downtown_west, chicago) and the smallest fleet (rome, 78
-vehicles, where features free of the fleet's scale matter most): 21.1 min on 2026-12-18.
-``--left-out all`` runs the ten (~55 min).  Two host devices share each update's episodes
-(``XLA_FLAGS``, unless set already).
+ED's level on the cities it trained on and on the one left out; at 32,000 it was above ED on both,
+on every seed, in a trial fold (``benchmarks/RESULTS.md`` §7).  With the target-trained runs that is
+~5.3 minutes per left-out city on the 2-core machine, so the default leaves out four cities, chosen
+before the runs: the three of the zero-shot pairs (nyc_brooklyn, shenzhen_downtown_west, chicago) and
+the smallest fleet (rome, 78 vehicles, where features free of the fleet's scale matter most): 21.1
+min on 2026-12-18.  ``--left-out all`` runs the ten (~55 min).  Two host devices share each update's
+episodes (``XLA_FLAGS``, unless set already).
 
 Writes ``experiments/results/leave_one_out.{md,json}``: per left-out city its demand imbalance, the
 gain vs ED of the nine-city policy and of the target-trained one (mean ± std over seeds) and their
@@ -45,26 +45,57 @@ from zero_shot import gain as pct  # noqa: E402
 
 from amodjax.cities import load_scenario  # noqa: E402
 from amodjax.cli import train  # noqa: E402
-from amodjax.core.scenario import demand_profile  # noqa: E402
+from amodjax.core.scenario import ScenarioError, demand_profile  # noqa: E402
 
 LEFT_OUT = ("nyc_brooklyn", "shenzhen_downtown_west", "chicago", "rome")  # see the docstring: the budget
+DEFAULTS = {"seeds": 3, "episodes": 32_000, "batch": 4, "target_episodes": 16_000, "features": "scale-free",
+            "cities": list(REAL_CITIES), "left_out": list(LEFT_OUT)}
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "experiments" / "results"
 
 
-def train_on(cities: list[str], out: Path, args) -> Path:
-    """Train on ``cities`` (several: the --episodes and --batch of a nine-city run; one: the target-trained
-    reference, --target-episodes at train.py's default batch)."""
-    if not args.report_only:
-        budget = (["--episodes", str(args.episodes), "--batch", str(args.batch)] if len(cities) > 1
-                  else ["--episodes", str(args.target_episodes)])
-        rc = train.main(["--scenario", *cities, "--data-dir", str(args.data_dir), "--features", args.features,
-                         *budget, "--seeds", str(args.seeds), "--out", str(out), "--overwrite", "--no-progress",
-                         "--eval-episodes", "10"])  # train.py's own final check; the table's evaluation is below
-        if rc != 0:
-            raise SystemExit(f"training on {' '.join(cities)} failed with exit code {rc}")
+def train_on(cities: list[str], out: Path, args, left_out: bool) -> Path:
+    """Train on ``cities``: the others of a left-out city (``left_out``: --episodes at --batch) or the
+    left-out city alone (the target-trained reference: --target-episodes at train.py's default batch).
+    With --report-only, check that the run in ``out`` was trained with that budget."""
+    episodes = args.episodes if left_out else args.target_episodes
+    if args.report_only:
+        trained = json.loads((out / "summary.json").read_text())["episodes"]
+        if trained != episodes:
+            raise SystemExit(f"{out} was trained for {trained} episodes, not the {episodes} this report would "
+                             "say: re-train it (run without --report-only) or pass its budget")
+        return out
+    budget = ["--episodes", str(episodes)] + (["--batch", str(args.batch)] if left_out else [])
+    rc = train.main(["--scenario", *cities, "--data-dir", str(args.data_dir), "--features", args.features,
+                     *budget, "--seeds", str(args.seeds), "--out", str(out), "--overwrite", "--no-progress",
+                     "--eval-episodes", "10"])  # train.py's own final check; the table's evaluation is below
+    if rc != 0:
+        raise SystemExit(f"training on {' '.join(cities)} failed with exit code {rc}")
     return out
+
+
+def resolve_left_out(left_out: list[str], cities: list[str]) -> list[str]:
+    """``--left-out``: the cities named (among ``cities``, each once), or ``all`` of them; ValueError otherwise."""
+    if "all" in left_out:
+        if left_out != ["all"]:
+            raise ValueError("--left-out all stands alone (it means every city of --cities)")
+        return list(cities)
+    if unknown := [c for c in left_out if c not in cities]:
+        raise ValueError(f"--left-out {' '.join(unknown)}: not among --cities ({' '.join(cities)})")
+    if len(set(left_out)) < len(left_out):
+        raise ValueError(f"--left-out names a city twice: {' '.join(left_out)}")
+    return list(left_out)
+
+
+def command_options(args) -> str:
+    """The options of this run that differ from the defaults, as they would be typed."""
+    options = ""
+    for name, default in DEFAULTS.items():
+        value = getattr(args, name)
+        if value != default:
+            options += f" --{name.replace('_', '-')} " + (" ".join(value) if isinstance(value, list) else str(value))
+    return options
 
 
 def city_row(city: str, rewards: dict, imbalance: float) -> dict:
@@ -75,8 +106,9 @@ def city_row(city: str, rewards: dict, imbalance: float) -> dict:
             "above_ed_every_seed": bool((pct(rewards["others"], rewards["ed"]) > 0).all())}
 
 
-def report(rows: list[dict], args, runtime_s: float, train_s: float) -> str:
-    """The markdown table of ``rows`` (:func:`city_row`, one per left-out city) and its summary."""
+def report(rows: list[dict], args, runtime_s: float, train_s: float, profiles: dict[str, dict]) -> str:
+    """The markdown table of ``rows`` (:func:`city_row`, one per left-out city), its summary, and the
+    ``demand_profile`` of every city (``profiles``)."""
     others = len(args.cities) - 1  # cities per leave-one-out policy
     trained_on = "nine" if others == 9 else str(others)
     lines = [f"| left out | demand imbalance | ED reward | trained on the other {trained_on} vs ED | "
@@ -88,8 +120,7 @@ def report(rows: list[dict], args, runtime_s: float, train_s: float) -> str:
                      f"{'yes' if r['above_ed_every_seed'] else 'no'} |")
     within = sum(r["relative_pct"] >= -WITHIN_PCT for r in rows)
     above = sum(r["above_ed_every_seed"] for r in rows)
-    command = "python experiments/leave_one_out.py" + ("" if tuple(args.left_out) == LEFT_OUT else
-                                                       " --left-out " + " ".join(args.left_out))
+    command = "python experiments/leave_one_out.py" + command_options(args)
     runtime = (f"Runtime {runtime_s / 60:.1f} min: evaluation of the runs already trained (`{command} --report-only`), "
                f"whose training took {train_s / 60:.1f} min (their `summary.json` wall_s)." if args.report_only else
                f"Runtime {runtime_s / 60:.1f} min ({train_s / 60:.1f} min training) on the 2-core CPU machine "
@@ -102,40 +133,50 @@ def report(rows: list[dict], args, runtime_s: float, train_s: float) -> str:
         "seeds.", "", *lines, "",
         f"{trained_on.capitalize()}-city policy within {WITHIN_PCT:g}% of the target-trained one on {within} of "
         f"{len(rows)} left-out cities; above ED on every seed on {above} of {len(rows)}.",
-        "Demand imbalance: `demand_profile` (as in zero_shot.md), the share of trips that would need an empty return.",
+        "", "Every city's demand (`demand_profile`, as in zero_shot.md): imbalance = the share of requested trips "
+        "that would need an empty return; revenue share = the largest region's expected revenue over an episode "
+        "over the mean region's.", "",
+        "| city | demand imbalance | largest region's revenue / mean |", "|---|---|---|",
+        *[f"| {c} | {q['imbalance']:.2f} | {q['max_revenue_share']:.2f} |" for c, q in profiles.items()], "",
         runtime, ""])
 
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--data-dir", type=Path, default=ROOT.parent / "shared" / "data")
-    p.add_argument("--seeds", type=seeds_arg, default=3)
-    p.add_argument("--episodes", type=int, default=32_000, help="training episodes per seed, nine-city runs")
-    p.add_argument("--batch", type=int, default=4, help="episodes per update, nine-city runs (divides --episodes)")
-    p.add_argument("--target-episodes", type=int, default=16_000, help="training episodes per seed, one-city runs")
-    p.add_argument("--features", default="scale-free", choices=["paper", "scale-free"])
-    p.add_argument("--cities", nargs="+", default=list(REAL_CITIES), help="the cities (default: the ten)")
-    p.add_argument("--left-out", nargs="+", default=list(LEFT_OUT), metavar="CITY",
-                   help="the cities left out in turn, among --cities, or 'all' (default: %(default)s)")
+    p.add_argument("--seeds", type=seeds_arg, default=DEFAULTS["seeds"])
+    p.add_argument("--episodes", type=int, default=DEFAULTS["episodes"],
+                   help="training episodes per seed, nine-city runs")
+    p.add_argument("--batch", type=int, default=DEFAULTS["batch"],
+                   help="episodes per update, nine-city runs (divides --episodes)")
+    p.add_argument("--target-episodes", type=int, default=DEFAULTS["target_episodes"],
+                   help="training episodes per seed, one-city runs")
+    p.add_argument("--features", default=DEFAULTS["features"], choices=["paper", "scale-free"])
+    p.add_argument("--cities", nargs="+", default=DEFAULTS["cities"], help="the cities (default: the ten)")
+    p.add_argument("--left-out", nargs="+", default=DEFAULTS["left_out"], metavar="CITY",
+                   help=f"the cities left out in turn, among --cities, or 'all' (default: {' '.join(LEFT_OUT)})")
     p.add_argument("--runs", type=Path, default=ROOT / "runs" / "leave_one_out")
     p.add_argument("--report-only", action="store_true", help="evaluate the runs already trained")
     args = p.parse_args()
-    if args.left_out == ["all"]:
-        args.left_out = list(args.cities)
-    if unknown := [c for c in args.left_out if c not in args.cities]:
-        p.error(f"--left-out {' '.join(unknown)}: not among --cities ({' '.join(args.cities)})")
+    if len(set(args.cities)) < 3:
+        p.error("--cities: at least three different cities (each left-out policy trains on two or more)")
+    try:
+        left_out = resolve_left_out(args.left_out, args.cities)
+        profiles = {c: demand_profile(load_scenario(c, data_dir=args.data_dir)) for c in args.cities}
+    except (ValueError, ScenarioError) as e:
+        p.error(str(e))
     reuse_compilations(args.runs)
     t0 = time.perf_counter()
-    runs = {c: {"others": train_on([o for o in args.cities if o != c], args.runs / f"without_{c}", args),
-                "target": train_on([c], args.runs / f"only_{c}", args)} for c in args.left_out}
+    runs = {c: {"others": train_on([o for o in args.cities if o != c], args.runs / f"without_{c}", args, True),
+                "target": train_on([c], args.runs / f"only_{c}", args, False)} for c in left_out}
     train_s = time.perf_counter() - t0
     if args.report_only:  # the trainings' own wall-clock times, as train.py recorded them
         train_s = sum(json.loads((run / "summary.json").read_text())["wall_s"]
                       for pair in runs.values() for run in pair.values())
     rows = [city_row(c, evaluate_on(c, runs[c], args.seeds, args.data_dir, args.runs / f"eval_{c}.json"),
-                     demand_profile(load_scenario(c, data_dir=args.data_dir))["imbalance"]) for c in args.left_out]
+                     profiles[c]["imbalance"]) for c in left_out]
     runtime = time.perf_counter() - t0
-    text = report(rows, args, runtime, train_s)
+    text = report(rows, args, runtime, train_s, profiles)
     print("\n" + text)
     RESULTS.mkdir(parents=True, exist_ok=True)
     (RESULTS / "leave_one_out.md").write_text(text)

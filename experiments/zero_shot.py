@@ -4,7 +4,7 @@
                                     [--features paper scale_free] [--pairs A:B ...] [--report-only]
 
 For each pair of cities (both directions; default: nyc_brooklyn <-> shenzhen_downtown_west, two
-real cities, and the NYC 4x4 stand-in <-> grid4x4, a real and a synthetic city), A2C-GNN is trained
+real cities, and the NYC 4x4 stand-in <-> grid4x4, a reconstruction and a synthetic city), A2C-GNN is trained
 on each city with seeds 0 .. K-1 (``train.py --seeds K``, the default settings) and each seed's
 best validated checkpoint is evaluated, unchanged, on the other city: 50 held-out demand seeds
 (train.py's final-evaluation seeds), paired with ED and with the policies trained on that city.
@@ -18,8 +18,11 @@ issue 9's target is met: the transferred policy above ED on every seed, and, bet
 cities, within 3% of the target-trained policy (for other pairs the gap is reported only).  A second
 table gives each city's demand profile (``amodjax.core.scenario.demand_profile``): how imbalanced its
 demand is and the range of its revenue feature, which a policy trained on another city never saw.
-Other ``--pairs`` write ``zero_shot_<a>-<b>....md`` and ``.json`` instead.  Training runs go to
-``runs/zero_shot/`` (``--report-only`` re-evaluates what is there).
+Other ``--pairs`` write ``zero_shot_<a>-<b>[__<c>-<d>...].md`` and ``.json`` instead (:func:`results_name`).
+Training runs go to ``runs/zero_shot/<features>/<city>``, shared by every pair a city is in (a run of
+other pairs retrains it, deterministically: the same checkpoints on the same machine and devices);
+the evaluations to ``runs/zero_shot/<features>/on_<target>__<a>-<b>.json``.  ``--report-only``
+re-evaluates what is there.
 """
 
 from __future__ import annotations
@@ -35,7 +38,7 @@ import numpy as np
 
 from amodjax.cities import load_scenario
 from amodjax.cli import evaluate, train
-from amodjax.core.scenario import demand_profile
+from amodjax.core.scenario import ScenarioError, demand_profile
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "experiments" / "results"
@@ -95,6 +98,30 @@ def pair_arg(text: str) -> tuple[str, str]:
     return a, b
 
 
+def repeated_pairs(pairs) -> list[str]:
+    """The pairs of ``pairs`` that repeat an earlier one, in either direction, as ``A:B``."""
+    seen, repeated = set(), []
+    for a, b in pairs:
+        if frozenset((a, b)) in seen:
+            repeated.append(f"{a}:{b}")
+        seen.add(frozenset((a, b)))
+    return repeated
+
+
+def results_name(pairs) -> str:
+    """``zero_shot`` for the default pairs, else ``zero_shot_<a>-<b>[__<c>-<d>...]`` (pairs in the given order)."""
+    return "zero_shot" if list(pairs) == PAIRS else "zero_shot_" + "__".join(f"{a}-{b}" for a, b in pairs)
+
+
+def runtime_line(runtime_s: float, train_s: float, options: str, report_only: bool) -> str:
+    """What the run took: in all, and, for ``--report-only``, the training its table rests on."""
+    command = f"`python experiments/zero_shot.py{options}`"
+    if report_only:
+        return (f"Runtime {runtime_s / 60:.1f} min ({command}): evaluation of the runs already trained, whose "
+                f"training took {train_s / 60:.1f} min by their `summary.json` wall_s.")
+    return f"Runtime {runtime_s / 60:.1f} min ({train_s / 60:.1f} min training) on the 2-core CPU machine ({command})."
+
+
 def profile_table(cities, data_dir: Path) -> tuple[list[str], dict]:
     """Markdown rows and a JSON record of each city's ``demand_profile``."""
     profiles = {c: demand_profile(load_scenario(c, data_dir=data_dir)) for c in cities}
@@ -118,11 +145,19 @@ def main() -> None:
     p.add_argument("--episodes", type=int, default=16_000)
     p.add_argument("--features", nargs="+", default=["paper", "scale_free"], choices=["paper", "scale_free"])
     p.add_argument("--pairs", nargs="+", type=pair_arg, default=PAIRS, metavar="A:B",
-                   help="pairs of cities, each run both ways (default: %(default)s)")
+                   help="pairs of cities, each run both ways (default: nyc_brooklyn:shenzhen_downtown_west "
+                        "nyc4x4:grid4x4)")
     p.add_argument("--runs", type=Path, default=ROOT / "runs" / "zero_shot")
     p.add_argument("--report-only", action="store_true", help="evaluate the runs already in --runs")
     args = p.parse_args()
     pairs = [tuple(pair) for pair in args.pairs]
+    if repeated := repeated_pairs(pairs):
+        p.error(f"--pairs {' '.join(repeated)}: a pair already given (each pair runs both ways)")
+    cities = list(dict.fromkeys(c for pair in pairs for c in pair))
+    try:  # before any training: an unknown city fails now, not after the others have trained
+        profile_rows, profiles = profile_table(cities, args.data_dir)
+    except ScenarioError as e:
+        p.error(f"--pairs: {e}")
     reuse_compilations(args.runs)
     t0 = time.perf_counter()
     rows, records, trained_runs = [], [], {}  # (features, city) -> run directory: a city in two pairs trains once
@@ -133,7 +168,8 @@ def main() -> None:
                     trained_runs[features, city] = train_city(city, features, args, args.runs)
             runs = {city: trained_runs[features, city] for city in (a, b)}
             for source, target in ((a, b), (b, a)):
-                r = evaluate_on(target, runs, args.seeds, args.data_dir, args.runs / features / f"on_{target}.json")
+                r = evaluate_on(target, runs, args.seeds, args.data_dir,
+                                args.runs / features / f"on_{target}__{a}-{b}.json")
                 transferred, trained = gain(r[source], r["ed"]), gain(r[target], r["ed"])
                 vs_target = float(100 * (np.mean(r[source]) - np.mean(r[target])) / abs(np.mean(r[target])))
                 # issue 9: above ED on every pair; within 3% of the target-trained policy between two real cities
@@ -149,8 +185,6 @@ def main() -> None:
                             f"{vs_target:+.2f}%{'' if real else ' (not a target: not two real cities)'} | "
                             f"{'yes' if above else 'no'} | {'yes' if ok else 'no'} |")
                 print(rows[-1], flush=True)
-    cities = list(dict.fromkeys(c for pair in pairs for c in pair))
-    profile_rows, profiles = profile_table(cities, args.data_dir)
     runtime = time.perf_counter() - t0
     train_s = sum(json.loads((run / "summary.json").read_text())["wall_s"] for run in trained_runs.values())
     options = "" if args.seeds == 3 and args.episodes == 16_000 else f" --seeds {args.seeds} --episodes {args.episodes}"
@@ -168,20 +202,18 @@ def main() -> None:
         f"Met on {sum(r['target_met'] for r in records)} of {len(records)} directions.", "",
         "The cities' demand (expected rates over an episode): imbalance = the share of requested trips that would "
         "have to be driven back empty to keep every region's vehicles where they started, sum |out - in| / "
-        "(2 sum out); revenue share = the largest region's expected revenue over the mean region's (the largest "
-        "scale-free revenue feature, summed over the episode).", "",
+        "(2 sum out); revenue share = the largest region's expected revenue over an episode over the mean "
+        "region's (close to the episode average of the largest scale-free revenue feature).", "",
         "| city | real | demand imbalance | largest region's revenue / mean |", "|---|---|---|---|",
         *profile_rows, "",
-        f"Runtime {runtime / 60:.1f} min (`python experiments/zero_shot.py{options}`"
-        + (f": evaluation of the runs already trained, whose training took {train_s / 60:.1f} min, their "
-           "`summary.json` wall_s)." if args.report_only else ")."),
-        ""])
+        runtime_line(runtime, train_s, options, args.report_only), ""])
     print("\n" + table)
     RESULTS.mkdir(parents=True, exist_ok=True)
-    name = "zero_shot" if pairs == PAIRS else "zero_shot_" + "_".join(f"{a}-{b}" for a, b in pairs)
+    name = results_name(pairs)
     (RESULTS / f"{name}.md").write_text(table)
     (RESULTS / f"{name}.json").write_text(json.dumps({"seeds": args.seeds, "episodes": args.episodes,
-                                                      "runtime_s": runtime, "results": records,
+                                                      "report_only": args.report_only, "runtime_s": runtime,
+                                                      "train_s": train_s, "results": records,
                                                       "demand_profiles": profiles}, indent=2))
 
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import importlib
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -37,10 +39,16 @@ def test_leave_one_out_refuses_to_leave_out_a_city_it_does_not_train_on():
     assert "--left-out atlantis: not among --cities" in run.stderr
 
 
+def _import_experiment(monkeypatch, name):
+    """An experiment module, imported with ``XLA_FLAGS`` restored afterwards (leave_one_out sets it on import)."""
+    monkeypatch.syspath_prepend(str(EXPERIMENTS))
+    monkeypatch.setenv("XLA_FLAGS", os.environ.get("XLA_FLAGS", ""))
+    return importlib.import_module(name)
+
+
 def test_leave_one_out_report_counts_the_targets_and_says_what_its_runtime_covers(monkeypatch):
     """The rows of ``leave_one_out.city_row`` and the table and summary ``leave_one_out.report`` makes of them."""
-    monkeypatch.syspath_prepend(str(EXPERIMENTS))
-    import leave_one_out
+    leave_one_out = _import_experiment(monkeypatch, "leave_one_out")
 
     def row(city, others, target):
         return leave_one_out.city_row(city, {"ed": 100.0, "others": others, "target": target}, imbalance=0.25)
@@ -49,21 +57,59 @@ def test_leave_one_out_report_counts_the_targets_and_says_what_its_runtime_cover
     rows += [row("below", [99.0, 103.0, 104.0], [103.0, 103.0, 103.0]),  # one seed below ED
              row("far", [101.0, 101.0, 101.0], [110.0, 110.0, 110.0])]  # 8.2% short of the target-trained
     cities = [r["city"] for r in rows]
-    args = SimpleNamespace(features="scale-free", seeds=3, episodes=8000, batch=4, target_episodes=16000,
-                           cities=cities, left_out=cities, report_only=False)
-    text = leave_one_out.report(rows, args, runtime_s=600.0, train_s=540.0)
-    table = [line for line in text.splitlines() if line.startswith("| city") or line.startswith("| below")
-             or line.startswith("| far")]
-    assert len(table) == 10
+    profiles = {c: {"imbalance": 0.25, "max_revenue_share": 2.0} for c in cities}
+    args = SimpleNamespace(**leave_one_out.DEFAULTS, report_only=False)
+    args.cities, args.left_out, args.episodes = cities, cities, 8000
+    text = leave_one_out.report(rows, args, runtime_s=600.0, train_s=540.0, profiles=profiles)
+    table = [line for line in text.splitlines() if line.split(" |")[0][2:] in cities]
+    assert len(table) == 10 + 10  # the results, and every city's demand profile
     assert "trained on the other nine vs ED" in text
     assert "| far | 0.25 | 100 | +1.00% ± 0.00 | +10.00% ± 0.00 | -8.18% | yes |" in text
     assert "| below | 0.25 | 100 | +2.00% ± 2.65 | +3.00% ± 0.00 | -0.97% | no |" in text
+    assert "| far | 0.25 | 2.00 |" in text
     assert ("Nine-city policy within 3% of the target-trained one on 9 of 10 left-out cities; "
             "above ED on every seed on 9 of 10.") in text
     assert "Runtime 10.0 min (9.0 min training)" in text
-    assert "--left-out city0 city1" in text  # not the default cities: the command says which
+    # the command as typed: every option that differs from the defaults, and only those
+    assert "`python experiments/leave_one_out.py --episodes 8000 --cities city0 " in text
+    assert "--left-out city0 city1" in text and "--batch" not in text and "--target-episodes" not in text
     # four of ten left out: the policies are still nine-city ones
     args.left_out = cities[:4]
-    assert "trained on the other nine vs ED" in leave_one_out.report(rows[:4], args, 600.0, 540.0)
+    assert "trained on the other nine vs ED" in leave_one_out.report(rows[:4], args, 600.0, 540.0, profiles)
     args.report_only = True
-    assert "evaluation of the runs already trained" in leave_one_out.report(rows, args, 120.0, 540.0)
+    text = leave_one_out.report(rows, args, 120.0, 540.0, profiles)
+    assert "Runtime 2.0 min: evaluation of the runs already trained" in text
+    assert "whose training took 9.0 min" in text
+
+
+def test_leave_one_out_resolves_the_cities_to_leave_out(monkeypatch):
+    resolve = _import_experiment(monkeypatch, "leave_one_out").resolve_left_out
+    cities = ["a", "b", "c"]
+    assert resolve(["all"], cities) == cities
+    assert resolve(["c", "a"], cities) == ["c", "a"]
+    with pytest.raises(ValueError, match="stands alone"):
+        resolve(["all", "a"], cities)
+    with pytest.raises(ValueError, match="--left-out d: not among --cities"):
+        resolve(["a", "d"], cities)
+    with pytest.raises(ValueError, match="twice"):
+        resolve(["a", "a"], cities)
+
+
+def test_zero_shot_names_its_results_and_refuses_a_repeated_pair(monkeypatch):
+    zero_shot = _import_experiment(monkeypatch, "zero_shot")
+    assert zero_shot.results_name(zero_shot.PAIRS) == "zero_shot"
+    assert zero_shot.results_name([("nyc_brooklyn", "chicago")]) == "zero_shot_nyc_brooklyn-chicago"
+    assert (zero_shot.results_name([("a_b", "c"), ("d", "e_f")]) == "zero_shot_a_b-c__d-e_f")
+    assert zero_shot.repeated_pairs([("a", "b"), ("c", "d"), ("b", "a"), ("a", "b")]) == ["b:a", "a:b"]
+    assert zero_shot.repeated_pairs(zero_shot.PAIRS) == []
+    line = zero_shot.runtime_line(60.0, 1500.0, " --report-only", report_only=True)
+    assert "Runtime 1.0 min (`python experiments/zero_shot.py --report-only`): evaluation" in line
+    assert "whose training took 25.0 min" in line
+    assert "(25.0 min training)" in zero_shot.runtime_line(1620.0, 1500.0, "", report_only=False)
+
+
+def test_zero_shot_refuses_an_unknown_city_before_training():
+    run = subprocess.run([sys.executable, str(EXPERIMENTS / "zero_shot.py"), "--pairs", "grid4x4:atlantis"],
+                         capture_output=True, text=True, timeout=300)
+    assert run.returncode == 2
+    assert "--pairs: " in run.stderr and "atlantis" in run.stderr
