@@ -46,6 +46,7 @@ PAIRS = [("nyc_brooklyn", "shenzhen_downtown_west"), ("nyc4x4", "grid4x4")]
 # the calibrated presets with public data (nyc4x4 is a reconstruction; grid4x4 and the like are synthetic)
 REAL_CITIES = ("chicago", "nyc_brooklyn", "nyc_man_north", "nyc_man_south", "rome", "san_francisco",
                "shenzhen_baoan", "shenzhen_downtown_east", "shenzhen_downtown_west", "washington_dc")
+FEATURES = ["paper", "scale_free"]  # both node-feature choices, by default
 EVAL_SEED, EVAL_EPISODES = 1_000_000, 50  # train.py's held-out evaluation demand seeds
 WITHIN_PCT = 3.0  # issue 9: zero-shot within 3% of the policy trained on the target
 
@@ -143,7 +144,7 @@ def main() -> None:
     p.add_argument("--data-dir", type=Path, default=ROOT.parent / "shared" / "data")
     p.add_argument("--seeds", type=seeds_arg, default=3)
     p.add_argument("--episodes", type=int, default=16_000)
-    p.add_argument("--features", nargs="+", default=["paper", "scale_free"], choices=["paper", "scale_free"])
+    p.add_argument("--features", nargs="+", default=list(FEATURES), choices=FEATURES)
     p.add_argument("--pairs", nargs="+", type=pair_arg, default=PAIRS, metavar="A:B",
                    help="pairs of cities, each run both ways (default: nyc_brooklyn:shenzhen_downtown_west "
                         "nyc4x4:grid4x4)")
@@ -189,6 +190,7 @@ def main() -> None:
     train_s = sum(json.loads((run / "summary.json").read_text())["wall_s"] for run in trained_runs.values())
     options = "" if args.seeds == 3 and args.episodes == 16_000 else f" --seeds {args.seeds} --episodes {args.episodes}"
     options += "" if pairs == PAIRS else " --pairs " + " ".join(f"{a}:{b}" for a, b in pairs)
+    options += "" if args.features == FEATURES else " --features " + " ".join(args.features)
     options += " --report-only" if args.report_only else ""
     table = "\n".join([
         f"Zero-shot transfer of A2C-GNN ({args.seeds} training seeds x {args.episodes} episodes per city; "
