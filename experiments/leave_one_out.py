@@ -40,12 +40,24 @@ from pathlib import Path
 os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=2")
 
 import numpy as np  # noqa: E402
-from zero_shot import EVAL_EPISODES, REAL_CITIES, WITHIN_PCT, evaluate_on, reuse_compilations, seeds_arg, spread  # noqa: E402
+from zero_shot import (  # noqa: E402
+    EVAL_EPISODES,
+    REAL_CITIES,
+    WITHIN_PCT,
+    check_budget,
+    command_options,
+    evaluate_on,
+    load_profiles,
+    profile_lines,
+    reuse_compilations,
+    runtime_line,
+    seeds_arg,
+    spread,
+)
 from zero_shot import gain as pct  # noqa: E402
 
-from amodjax.cities import load_scenario  # noqa: E402
 from amodjax.cli import train  # noqa: E402
-from amodjax.core.scenario import ScenarioError, demand_profile  # noqa: E402
+from amodjax.core.scenario import ScenarioError  # noqa: E402
 
 LEFT_OUT = ("nyc_brooklyn", "shenzhen_downtown_west", "chicago", "rome")  # see the docstring: the budget
 DEFAULTS = {"seeds": 3, "episodes": 32_000, "batch": 4, "target_episodes": 16_000, "features": "scale-free",
@@ -61,11 +73,7 @@ def train_on(cities: list[str], out: Path, args, left_out: bool) -> Path:
     With --report-only, check that the run in ``out`` was trained with that budget."""
     episodes = args.episodes if left_out else args.target_episodes
     if args.report_only:
-        trained = json.loads((out / "summary.json").read_text())["episodes"]
-        if trained != episodes:
-            raise SystemExit(f"{out} was trained for {trained} episodes, not the {episodes} this report would "
-                             "say: re-train it (run without --report-only) or pass its budget")
-        return out
+        return check_budget(out, episodes)
     budget = ["--episodes", str(episodes)] + (["--batch", str(args.batch)] if left_out else [])
     rc = train.main(["--scenario", *cities, "--data-dir", str(args.data_dir), "--features", args.features,
                      *budget, "--seeds", str(args.seeds), "--out", str(out), "--overwrite", "--no-progress",
@@ -88,16 +96,6 @@ def resolve_left_out(left_out: list[str], cities: list[str]) -> list[str]:
     return list(left_out)
 
 
-def command_options(args) -> str:
-    """The options of this run that differ from the defaults, as they would be typed."""
-    options = ""
-    for name, default in DEFAULTS.items():
-        value = getattr(args, name)
-        if value != default:
-            options += f" --{name.replace('_', '-')} " + (" ".join(value) if isinstance(value, list) else str(value))
-    return options
-
-
 def city_row(city: str, rewards: dict, imbalance: float) -> dict:
     """One table row from ``evaluate_on``'s ``rewards`` (``ed``; ``others``, ``target``: per seed) and the
     city's demand imbalance (``demand_profile``)."""
@@ -107,8 +105,8 @@ def city_row(city: str, rewards: dict, imbalance: float) -> dict:
 
 
 def report(rows: list[dict], args, runtime_s: float, train_s: float, profiles: dict[str, dict]) -> str:
-    """The markdown table of ``rows`` (:func:`city_row`, one per left-out city), its summary, and the
-    ``demand_profile`` of every city (``profiles``)."""
+    """The markdown table of ``rows`` (:func:`city_row`, one per left-out city), its summary, and every
+    city's demand profile (``profiles``, from ``load_profiles``)."""
     others = len(args.cities) - 1  # cities per leave-one-out policy
     trained_on = "nine" if others == 9 else str(others)
     lines = [f"| left out | demand imbalance | ED reward | trained on the other {trained_on} vs ED | "
@@ -120,11 +118,7 @@ def report(rows: list[dict], args, runtime_s: float, train_s: float, profiles: d
                      f"{'yes' if r['above_ed_every_seed'] else 'no'} |")
     within = sum(r["relative_pct"] >= -WITHIN_PCT for r in rows)
     above = sum(r["above_ed_every_seed"] for r in rows)
-    command = "python experiments/leave_one_out.py" + command_options(args)
-    runtime = (f"Runtime {runtime_s / 60:.1f} min: evaluation of the runs already trained (`{command} --report-only`), "
-               f"whose training took {train_s / 60:.1f} min (their `summary.json` wall_s)." if args.report_only else
-               f"Runtime {runtime_s / 60:.1f} min ({train_s / 60:.1f} min training) on the 2-core CPU machine "
-               f"(`{command}`).")
+    command = "python experiments/leave_one_out.py" + command_options(args, DEFAULTS)
     return "\n".join([
         f"Leave-one-out over {len(args.cities)} real cities, {len(rows)} of them left out in turn: A2C-GNN trained on "
         f"the other {trained_on} together (features {args.features}, {args.seeds} seeds x {args.episodes} episodes, "
@@ -133,12 +127,7 @@ def report(rows: list[dict], args, runtime_s: float, train_s: float, profiles: d
         "seeds.", "", *lines, "",
         f"{trained_on.capitalize()}-city policy within {WITHIN_PCT:g}% of the target-trained one on {within} of "
         f"{len(rows)} left-out cities; above ED on every seed on {above} of {len(rows)}.",
-        "", "Every city's demand (`demand_profile`, as in zero_shot.md): imbalance = the share of requested trips "
-        "that would need an empty return; revenue share = the largest region's expected revenue over an episode "
-        "over the mean region's.", "",
-        "| city | demand imbalance | largest region's revenue / mean |", "|---|---|---|",
-        *[f"| {c} | {q['imbalance']:.2f} | {q['max_revenue_share']:.2f} |" for c, q in profiles.items()], "",
-        runtime, ""])
+        "", *profile_lines(profiles), "", runtime_line(runtime_s, train_s, command, args.report_only), ""])
 
 
 def main() -> None:
@@ -162,7 +151,7 @@ def main() -> None:
         p.error("--cities: at least three different cities (each left-out policy trains on two or more)")
     try:
         left_out = resolve_left_out(args.left_out, args.cities)
-        profiles = {c: demand_profile(load_scenario(c, data_dir=args.data_dir)) for c in args.cities}
+        profiles = load_profiles(args.cities, args.data_dir)
     except (ValueError, ScenarioError) as e:
         p.error(str(e))
     reuse_compilations(args.runs)

@@ -47,18 +47,30 @@ PAIRS = [("nyc_brooklyn", "shenzhen_downtown_west"), ("nyc4x4", "grid4x4")]
 REAL_CITIES = ("chicago", "nyc_brooklyn", "nyc_man_north", "nyc_man_south", "rome", "san_francisco",
                "shenzhen_baoan", "shenzhen_downtown_east", "shenzhen_downtown_west", "washington_dc")
 FEATURES = ["paper", "scale_free"]  # both node-feature choices, by default
+DEFAULTS = {"seeds": 3, "episodes": 16_000, "features": FEATURES, "pairs": PAIRS}  # as typed when left out
 EVAL_SEED, EVAL_EPISODES = 1_000_000, 50  # train.py's held-out evaluation demand seeds
 WITHIN_PCT = 3.0  # issue 9: zero-shot within 3% of the policy trained on the target
 
 
+def check_budget(out: Path, episodes: int) -> Path:
+    """``out``, a run of ``episodes`` per seed (its ``summary.json``); SystemExit naming the difference if not,
+    so that ``--report-only`` never reports runs of another budget under this one's."""
+    trained = json.loads((out / "summary.json").read_text())["episodes"]
+    if trained != episodes:
+        raise SystemExit(f"{out} was trained for {trained} episodes, not the {episodes} this report would say: "
+                         "re-train it (run without --report-only) or pass its budget")
+    return out
+
+
 def train_city(city: str, features: str, args, runs: Path) -> Path:
     out = runs / features / city
-    if not args.report_only:
-        rc = train.main(["--scenario", city, "--data-dir", str(args.data_dir), "--features", features,
-                         "--episodes", str(args.episodes), "--seeds", str(args.seeds), "--out", str(out),
-                         "--overwrite", "--no-progress"])
-        if rc != 0:
-            raise SystemExit(f"training {city} ({features}) failed with exit code {rc}")
+    if args.report_only:
+        return check_budget(out, args.episodes)
+    rc = train.main(["--scenario", city, "--data-dir", str(args.data_dir), "--features", features,
+                     "--episodes", str(args.episodes), "--seeds", str(args.seeds), "--out", str(out),
+                     "--overwrite", "--no-progress"])
+    if rc != 0:
+        raise SystemExit(f"training {city} ({features}) failed with exit code {rc}")
     return out
 
 
@@ -109,26 +121,47 @@ def repeated_pairs(pairs) -> list[str]:
     return repeated
 
 
+def command_options(args, defaults: dict) -> str:
+    """The options of ``args`` that differ from ``defaults``, as they would be typed (a pair as ``A:B``)."""
+    options = ""
+    for name, default in defaults.items():
+        value = getattr(args, name)
+        if value != default:
+            words = value if isinstance(value, list) else [value]
+            options += f" --{name.replace('_', '-')} " + " ".join(":".join(w) if isinstance(w, tuple) else str(w)
+                                                                  for w in words)
+    return options
+
+
 def results_name(pairs) -> str:
     """``zero_shot`` for the default pairs, else ``zero_shot_<a>-<b>[__<c>-<d>...]`` (pairs in the given order)."""
     return "zero_shot" if list(pairs) == PAIRS else "zero_shot_" + "__".join(f"{a}-{b}" for a, b in pairs)
 
 
-def runtime_line(runtime_s: float, train_s: float, options: str, report_only: bool) -> str:
-    """What the run took: in all, and, for ``--report-only``, the training its table rests on."""
-    command = f"`python experiments/zero_shot.py{options}`"
+def runtime_line(runtime_s: float, train_s: float, command: str, report_only: bool) -> str:
+    """What the run of ``command`` took: in all, and, for ``--report-only``, the training its table rests on."""
+    took = f"Runtime {runtime_s / 60:.1f} min"
     if report_only:
-        return (f"Runtime {runtime_s / 60:.1f} min ({command}): evaluation of the runs already trained, whose "
-                f"training took {train_s / 60:.1f} min by their `summary.json` wall_s.")
-    return f"Runtime {runtime_s / 60:.1f} min ({train_s / 60:.1f} min training) on the 2-core CPU machine ({command})."
+        return (f"{took}: evaluation of the runs already trained (`{command} --report-only`), whose training took "
+                f"{train_s / 60:.1f} min (their `summary.json` wall_s).")
+    return f"{took} ({train_s / 60:.1f} min training) on the 2-core CPU machine (`{command}`)."
 
 
-def profile_table(cities, data_dir: Path) -> tuple[list[str], dict]:
-    """Markdown rows and a JSON record of each city's ``demand_profile``."""
-    profiles = {c: demand_profile(load_scenario(c, data_dir=data_dir)) for c in cities}
-    rows = [f"| {c} | {'yes' if c in REAL_CITIES else 'no'} | {p['imbalance']:.2f} | {p['max_revenue_share']:.2f} |"
-            for c, p in profiles.items()]
-    return rows, profiles
+def load_profiles(cities, data_dir: Path) -> dict[str, dict]:
+    """Each city's ``demand_profile`` (ScenarioError for a city that cannot be loaded)."""
+    return {c: demand_profile(load_scenario(c, data_dir=data_dir)) for c in cities}
+
+
+def profile_lines(profiles: dict[str, dict]) -> list[str]:
+    """A caption and a markdown table of the ``profiles`` of :func:`load_profiles`."""
+    return [
+        "The cities' demand (expected rates over an episode): imbalance = the share of requested trips that would "
+        "have to be driven back empty to keep every region's vehicles where they started, sum |out - in| / "
+        "(2 sum out); revenue share = the largest region's expected revenue over an episode over the mean "
+        "region's (close to the episode average of the largest scale-free revenue feature).", "",
+        "| city | real | demand imbalance | largest region's revenue / mean |", "|---|---|---|---|",
+        *[f"| {c} | {'yes' if c in REAL_CITIES else 'no'} | {q['imbalance']:.2f} | {q['max_revenue_share']:.2f} |"
+          for c, q in profiles.items()]]
 
 
 def gain(rewards, ed: float) -> np.ndarray:
@@ -142,10 +175,10 @@ def spread(x: np.ndarray) -> str:
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--data-dir", type=Path, default=ROOT.parent / "shared" / "data")
-    p.add_argument("--seeds", type=seeds_arg, default=3)
-    p.add_argument("--episodes", type=int, default=16_000)
-    p.add_argument("--features", nargs="+", default=list(FEATURES), choices=FEATURES)
-    p.add_argument("--pairs", nargs="+", type=pair_arg, default=PAIRS, metavar="A:B",
+    p.add_argument("--seeds", type=seeds_arg, default=DEFAULTS["seeds"])
+    p.add_argument("--episodes", type=int, default=DEFAULTS["episodes"])
+    p.add_argument("--features", nargs="+", default=DEFAULTS["features"], choices=FEATURES)
+    p.add_argument("--pairs", nargs="+", type=pair_arg, default=DEFAULTS["pairs"], metavar="A:B",
                    help="pairs of cities, each run both ways (default: nyc_brooklyn:shenzhen_downtown_west "
                         "nyc4x4:grid4x4)")
     p.add_argument("--runs", type=Path, default=ROOT / "runs" / "zero_shot")
@@ -156,7 +189,7 @@ def main() -> None:
         p.error(f"--pairs {' '.join(repeated)}: a pair already given (each pair runs both ways)")
     cities = list(dict.fromkeys(c for pair in pairs for c in pair))
     try:  # before any training: an unknown city fails now, not after the others have trained
-        profile_rows, profiles = profile_table(cities, args.data_dir)
+        profiles = load_profiles(cities, args.data_dir)
     except ScenarioError as e:
         p.error(f"--pairs: {e}")
     reuse_compilations(args.runs)
@@ -188,10 +221,7 @@ def main() -> None:
                 print(rows[-1], flush=True)
     runtime = time.perf_counter() - t0
     train_s = sum(json.loads((run / "summary.json").read_text())["wall_s"] for run in trained_runs.values())
-    options = "" if args.seeds == 3 and args.episodes == 16_000 else f" --seeds {args.seeds} --episodes {args.episodes}"
-    options += "" if pairs == PAIRS else " --pairs " + " ".join(f"{a}:{b}" for a, b in pairs)
-    options += "" if args.features == FEATURES else " --features " + " ".join(args.features)
-    options += " --report-only" if args.report_only else ""
+    command = "python experiments/zero_shot.py" + command_options(args, DEFAULTS)
     table = "\n".join([
         f"Zero-shot transfer of A2C-GNN ({args.seeds} training seeds x {args.episodes} episodes per city; "
         f"{EVAL_EPISODES} held-out demand seeds, paired; reward gain vs ED, mean ± std over seeds).",
@@ -202,13 +232,7 @@ def main() -> None:
         f"Targets (issue 9): the transferred policy above ED on every seed, on every pair; between two real "
         f"cities also within {WITHIN_PCT:.0f}% of the policy trained on the target. "
         f"Met on {sum(r['target_met'] for r in records)} of {len(records)} directions.", "",
-        "The cities' demand (expected rates over an episode): imbalance = the share of requested trips that would "
-        "have to be driven back empty to keep every region's vehicles where they started, sum |out - in| / "
-        "(2 sum out); revenue share = the largest region's expected revenue over an episode over the mean "
-        "region's (close to the episode average of the largest scale-free revenue feature).", "",
-        "| city | real | demand imbalance | largest region's revenue / mean |", "|---|---|---|---|",
-        *profile_rows, "",
-        runtime_line(runtime, train_s, options, args.report_only), ""])
+        *profile_lines(profiles), "", runtime_line(runtime, train_s, command, args.report_only), ""])
     print("\n" + table)
     RESULTS.mkdir(parents=True, exist_ok=True)
     name = results_name(pairs)

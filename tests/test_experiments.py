@@ -66,7 +66,7 @@ def test_leave_one_out_report_counts_the_targets_and_says_what_its_runtime_cover
     assert "trained on the other nine vs ED" in text
     assert "| far | 0.25 | 100 | +1.00% ± 0.00 | +10.00% ± 0.00 | -8.18% | yes |" in text
     assert "| below | 0.25 | 100 | +2.00% ± 2.65 | +3.00% ± 0.00 | -0.97% | no |" in text
-    assert "| far | 0.25 | 2.00 |" in text
+    assert "| far | no | 0.25 | 2.00 |" in text
     assert ("Nine-city policy within 3% of the target-trained one on 9 of 10 left-out cities; "
             "above ED on every seed on 9 of 10.") in text
     assert "Runtime 10.0 min (9.0 min training)" in text
@@ -102,10 +102,24 @@ def test_zero_shot_names_its_results_and_refuses_a_repeated_pair(monkeypatch):
     assert (zero_shot.results_name([("a_b", "c"), ("d", "e_f")]) == "zero_shot_a_b-c__d-e_f")
     assert zero_shot.repeated_pairs([("a", "b"), ("c", "d"), ("b", "a"), ("a", "b")]) == ["b:a", "a:b"]
     assert zero_shot.repeated_pairs(zero_shot.PAIRS) == []
-    line = zero_shot.runtime_line(60.0, 1500.0, " --report-only", report_only=True)
-    assert "Runtime 1.0 min (`python experiments/zero_shot.py --report-only`): evaluation" in line
+    line = zero_shot.runtime_line(60.0, 1500.0, "python experiments/zero_shot.py", report_only=True)
+    assert ("Runtime 1.0 min: evaluation of the runs already trained "
+            "(`python experiments/zero_shot.py --report-only`)") in line
     assert "whose training took 25.0 min" in line
-    assert "(25.0 min training)" in zero_shot.runtime_line(1620.0, 1500.0, "", report_only=False)
+    assert "(25.0 min training)" in zero_shot.runtime_line(1620.0, 1500.0, "cmd", report_only=False)
+    # the command as typed: a pair as A:B, and only the options that differ from the defaults
+    args = SimpleNamespace(**zero_shot.DEFAULTS)
+    assert zero_shot.command_options(args, zero_shot.DEFAULTS) == ""
+    args.pairs, args.seeds = [("nyc_brooklyn", "chicago")], 5
+    assert zero_shot.command_options(args, zero_shot.DEFAULTS) == " --seeds 5 --pairs nyc_brooklyn:chicago"
+
+
+def test_a_report_only_run_refuses_runs_of_another_budget(monkeypatch, tmp_path):
+    zero_shot = _import_experiment(monkeypatch, "zero_shot")
+    (tmp_path / "summary.json").write_text('{"episodes": 100, "wall_s": 1.0}')
+    assert zero_shot.check_budget(tmp_path, 100) == tmp_path
+    with pytest.raises(SystemExit, match="trained for 100 episodes, not the 200"):
+        zero_shot.check_budget(tmp_path, 200)
 
 
 def test_zero_shot_refuses_an_unknown_city_before_training():
