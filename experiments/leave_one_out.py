@@ -25,7 +25,8 @@ episodes (``XLA_FLAGS``, unless set already).
 
 Writes ``experiments/results/leave_one_out.{md,json}``: per left-out city its demand imbalance, the
 gain vs ED of the nine-city policy and of the target-trained one (mean ± std over seeds) and their
-ratio.  Training runs go to ``runs/leave_one_out/``.
+ratio; ``--left-out all`` writes ``leave_one_out_all.{md,json}`` and other folds
+``leave_one_out_<a>__<b>....{md,json}`` (:func:`results_name`).  Training runs go to ``runs/leave_one_out/``.
 """
 
 from __future__ import annotations
@@ -94,6 +95,15 @@ def resolve_left_out(left_out: list[str], cities: list[str]) -> list[str]:
     if len(set(left_out)) < len(left_out):
         raise ValueError(f"--left-out names a city twice: {' '.join(left_out)}")
     return list(left_out)
+
+
+def results_name(left_out: list[str], cities: list[str]) -> str:
+    """``leave_one_out`` for the default four folds of the ten cities, ``leave_one_out_all`` for all ten
+    (``--left-out all``), else ``leave_one_out_<a>__<b>...`` (the left-out cities in the given order), so that
+    other folds never overwrite the default table."""
+    if list(cities) == DEFAULTS["cities"] and list(left_out) in (DEFAULTS["left_out"], DEFAULTS["cities"]):
+        return "leave_one_out" if list(left_out) == DEFAULTS["left_out"] else "leave_one_out_all"
+    return "leave_one_out_" + "__".join(left_out)
 
 
 def city_row(city: str, rewards: dict, imbalance: float) -> dict:
@@ -168,9 +178,11 @@ def main() -> None:
     text = report(rows, args, runtime, train_s, profiles)
     print("\n" + text)
     RESULTS.mkdir(parents=True, exist_ok=True)
-    (RESULTS / "leave_one_out.md").write_text(text)
+    name = results_name(left_out, args.cities)
+    (RESULTS / f"{name}.md").write_text(text)
     doc = {"rows": rows, "args": {k: str(v) for k, v in vars(args).items()}, "runtime_s": runtime, "train_s": train_s}
-    (RESULTS / "leave_one_out.json").write_text(json.dumps(doc, indent=2))
+    (RESULTS / f"{name}.json").write_text(json.dumps(doc, indent=2))
+    print(f"written to {RESULTS / name}.md and .json")
 
 
 if __name__ == "__main__":

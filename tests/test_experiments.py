@@ -95,6 +95,15 @@ def test_leave_one_out_resolves_the_cities_to_leave_out(monkeypatch):
         resolve(["a", "a"], cities)
 
 
+def test_leave_one_out_names_its_results_by_the_folds(monkeypatch):
+    leave_one_out = _import_experiment(monkeypatch, "leave_one_out")
+    name, ten = leave_one_out.results_name, leave_one_out.DEFAULTS["cities"]
+    assert name(leave_one_out.DEFAULTS["left_out"], ten) == "leave_one_out"
+    assert name(leave_one_out.resolve_left_out(["all"], ten), ten) == "leave_one_out_all"
+    assert name(["rome", "chicago"], ten) == "leave_one_out_rome__chicago"
+    assert name(["a", "b", "c"], ["a", "b", "c"]) == "leave_one_out_a__b__c"  # other cities: named by the folds
+
+
 def test_zero_shot_names_its_results_and_refuses_a_repeated_pair(monkeypatch):
     zero_shot = _import_experiment(monkeypatch, "zero_shot")
     assert zero_shot.results_name(zero_shot.PAIRS) == "zero_shot"
