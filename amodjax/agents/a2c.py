@@ -72,6 +72,7 @@ class A2CConfig:
     max_grad_norm: float | None = None  # the reference does not clip
     min_concentration: float = 1.0  # added to the actor's softplus output on real regions (the reference: 0)
     entropy_coef: float = 0.0  # actor loss - entropy_coef * sum_t entropy (the reference: 0)
+    final_lr_fraction: float = 1.0  # both learning rates decay linearly to this fraction over the run (1: constant)
     grid_shape: tuple[int, int] | None = None
     ed_start: bool = True  # MLP/CNN actors start at ED's mean action (amodjax.agents.networks); the GCN ignores it
 
@@ -91,6 +92,8 @@ class A2CConfig:
         for name in ("min_concentration", "entropy_coef"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if not 0 <= self.final_lr_fraction <= 1:
+            raise ValueError(f"final_lr_fraction must be in [0, 1], got {self.final_lr_fraction}")
         if self.max_grad_norm is not None and not self.max_grad_norm > 0:
             raise ValueError(f"max_grad_norm must be > 0 or None, got {self.max_grad_norm}")
         if self.grid_shape is not None:  # JSON gives a list back
@@ -135,9 +138,14 @@ def grid_shape(scenario: Scenario) -> tuple[int, int] | None:
     return shape
 
 
-def _optimizer(lr: float, max_grad_norm: float | None) -> optax.GradientTransformation:
+def _optimizer(lr: float, config: A2CConfig) -> optax.GradientTransformation:
+    """Adam at ``lr``, decaying linearly to ``lr * final_lr_fraction`` at the run's last update (a constant
+    rate when the fraction is 1: the optimiser state, and so the checkpoints, are then the plain Adam's)."""
+    if config.final_lr_fraction != 1:
+        lr = optax.linear_schedule(lr, lr * config.final_lr_fraction, max(config.updates - 1, 1))
     adam = optax.adam(lr)
-    return adam if max_grad_norm is None else optax.chain(optax.clip_by_global_norm(max_grad_norm), adam)
+    clip = config.max_grad_norm
+    return adam if clip is None else optax.chain(optax.clip_by_global_norm(clip), adam)
 
 
 def standardized_returns(rewards: jax.Array, gamma: float) -> jax.Array:
@@ -198,8 +206,8 @@ class A2C:
                              f"{episode_sharding.num_devices} devices (--batch must be a multiple of --devices)")
         self.config, self.env, self.episode_sharding = config, env, episode_sharding
         self.replicated = None if episode_sharding is None else NamedSharding(episode_sharding.mesh, P())
-        self.actor_opt = _optimizer(config.actor_lr, config.max_grad_norm)
-        self.critic_opt = _optimizer(config.critic_lr, config.max_grad_norm)
+        self.actor_opt = _optimizer(config.actor_lr, config)
+        self.critic_opt = _optimizer(config.critic_lr, config)
 
     def place(self, tree):
         """``tree`` replicated over the devices of ``episode_sharding``, where training keeps its state."""

@@ -87,6 +87,9 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help=f"added to the actor's concentrations (default {A2CConfig.min_concentration}; faithful 0)")
     t.add_argument("--max-grad-norm", type=float, help="clip each network's global gradient norm (default: no clip)")
     t.add_argument("--entropy-coef", type=float, help="entropy bonus of the actor loss (default 0)")
+    t.add_argument("--final-lr-fraction", type=float,
+                   help="learning rates decay linearly to this fraction of theirs by the last update "
+                        "(default 1: constant)")
     t.add_argument("--ed-start", action=argparse.BooleanOptionalAction,
                    help="MLP/CNN actors start at equal distribution's mean action (default; faithful: no; "
                         "ignored by gcn)")
@@ -135,7 +138,8 @@ def a2c_config(args: argparse.Namespace, scenario: Scenario) -> A2CConfig:
     lr = dict(actor_lr=args.lr, critic_lr=args.lr) if args.lr is not None else {}
     explicit = dict(episodes=args.episodes, batch=args.batch, actor_lr=args.actor_lr, critic_lr=args.critic_lr,
                     min_concentration=args.min_concentration, max_grad_norm=args.max_grad_norm,
-                    entropy_coef=args.entropy_coef, ed_start=args.ed_start)
+                    entropy_coef=args.entropy_coef, final_lr_fraction=args.final_lr_fraction,
+                    ed_start=args.ed_start)
     overrides = {**lr, **{k: v for k, v in explicit.items() if v is not None}}
     return replace(base, network=args.network, gamma=args.gamma, updates_per_call=args.updates_per_call,
                    grid_shape=grid_shape(scenario) if args.network == "cnn" else None, **overrides)

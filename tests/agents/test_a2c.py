@@ -305,3 +305,21 @@ def test_a_corrupt_checkpoint_is_named(tmp_path):
     path.write_bytes(b"\x93\x01not a checkpoint")
     with pytest.raises(ValueError, match="bad.msgpack: not a readable amodjax checkpoint"):
         checkpoint.load_meta(path)
+
+
+@pytest.mark.parametrize("fraction", [0.0, 1.0])
+def test_learning_rates_decay_to_their_final_fraction_at_the_last_update(fraction):
+    """``final_lr_fraction``: the rates fall linearly to that fraction of theirs by the run's last update, so
+    at 0 the last update leaves the networks unchanged; at 1 (constant rates, the default) it does not."""
+    config = A2CConfig(episodes=4, batch=2, updates_per_call=1, final_lr_fraction=fraction)
+    _, init, chunk = make_train(config, AMoDEnv())
+    first, _ = chunk(init(jax.random.key(0), CITY), CITY)
+    last, _ = chunk(first, CITY)
+    moved = [not np.array_equal(np.asarray(a), np.asarray(b))
+             for a, b in zip(jax.tree.leaves(first.params), jax.tree.leaves(last.params), strict=True)]
+    assert any(moved) == (fraction == 1.0)
+
+
+def test_final_lr_fraction_outside_zero_one_is_refused():
+    with pytest.raises(ValueError, match="final_lr_fraction must be in"):
+        A2CConfig(final_lr_fraction=1.5)
