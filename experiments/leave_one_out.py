@@ -25,7 +25,7 @@ episodes (``XLA_FLAGS``, unless set already).
 
 Writes ``experiments/results/leave_one_out.{md,json}``: per left-out city its demand imbalance, the
 gain vs ED of the nine-city policy and of the target-trained one (mean ± std over seeds) and their
-ratio; ``--left-out all`` writes ``leave_one_out_all.{md,json}`` and other folds
+ratio; ``--left-out all`` (of the default ten) writes ``leave_one_out_all.{md,json}`` and other folds
 ``leave_one_out_<a>__<b>....{md,json}`` (:func:`results_name`).  Training runs go to ``runs/leave_one_out/``.
 """
 
@@ -98,9 +98,10 @@ def resolve_left_out(left_out: list[str], cities: list[str]) -> list[str]:
 
 
 def results_name(left_out: list[str], cities: list[str]) -> str:
-    """``leave_one_out`` for the default four folds of the ten cities, ``leave_one_out_all`` for all ten
-    (``--left-out all``), else ``leave_one_out_<a>__<b>...`` (the left-out cities in the given order), so that
-    other folds never overwrite the default table."""
+    """``leave_one_out`` for the default four folds of the default ten cities, ``leave_one_out_all`` for all
+    ten of them (``--left-out all``), else ``leave_one_out_<a>__<b>...`` (the left-out cities in the given
+    order): other folds never overwrite the default table.  The name says only the folds: a run of the
+    default folds with another budget, or of the same folds with other ``--cities``, writes over its namesake."""
     if list(cities) == DEFAULTS["cities"] and list(left_out) in (DEFAULTS["left_out"], DEFAULTS["cities"]):
         return "leave_one_out" if list(left_out) == DEFAULTS["left_out"] else "leave_one_out_all"
     return "leave_one_out_" + "__".join(left_out)

@@ -139,8 +139,9 @@ def grid_shape(scenario: Scenario) -> tuple[int, int] | None:
 
 
 def _optimizer(lr: float, config: A2CConfig) -> optax.GradientTransformation:
-    """Adam at ``lr``, decaying linearly to ``lr * final_lr_fraction`` at the run's last update (a constant
-    rate when the fraction is 1: the optimiser state, and so the checkpoints, are then the plain Adam's)."""
+    """Adam at ``lr``, decaying linearly to ``lr * final_lr_fraction`` at the run's last update (a run of one
+    update keeps ``lr``); a constant rate when the fraction is 1, whose optimiser state, and so the checkpoints,
+    are then the plain Adam's (a schedule adds a step counter; ``train.py --init`` takes only the networks)."""
     if config.final_lr_fraction != 1:
         lr = optax.linear_schedule(lr, lr * config.final_lr_fraction, max(config.updates - 1, 1))
     adam = optax.adam(lr)

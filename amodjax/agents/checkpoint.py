@@ -46,6 +46,21 @@ def load(path: Path, target) -> tuple[object, dict]:
     Raises ``ValueError`` naming the file when its arrays do not fit ``target`` (another network).
     """
     state, meta = _read(path)
+    return _restore(path, state, target), meta
+
+
+def load_params(path: Path, params) -> dict:
+    """Only the networks of a checkpoint, restored into the structure of ``params`` (a state's ``params``),
+    whatever optimiser its run had (e.g. a decaying learning rate, whose Adam state holds one more counter).
+
+    Raises ``ValueError`` naming the file when its arrays do not fit ``params`` (another network).
+    """
+    state, _ = _read(path)
+    return _restore(path, state.get("params", {}), params)
+
+
+def _restore(path: Path, state: dict, target):
+    """``state`` (a state dict read from ``path``) in the structure of ``target``; ``ValueError`` if it does not fit."""
     try:
         restored = serialization.from_state_dict(keys_to_data(target), state)
         restored = jax.tree.map(lambda t, r: jax.random.wrap_key_data(r) if _is_key(t) else jax.numpy.asarray(r),
@@ -58,7 +73,7 @@ def load(path: Path, target) -> tuple[object, dict]:
     if bad:
         raise ValueError(f"{path}: its parameters do not fit this network (shape {bad[0][1]} where {bad[0][0]} "
                          "is needed)")
-    return restored, meta
+    return restored
 
 
 def resolve(path: str | Path, name: str = BEST) -> Path:

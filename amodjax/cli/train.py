@@ -88,8 +88,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     t.add_argument("--max-grad-norm", type=float, help="clip each network's global gradient norm (default: no clip)")
     t.add_argument("--entropy-coef", type=float, help="entropy bonus of the actor loss (default 0)")
     t.add_argument("--final-lr-fraction", type=float,
-                   help="learning rates decay linearly to this fraction of theirs by the last update "
-                        "(default 1: constant)")
+                   help="actor and critic learning rates fall linearly from their set values (--lr, --actor-lr, "
+                        "--critic-lr) to this fraction of them at the run's last update; in [0, 1] (default 1: "
+                        "constant)")
     t.add_argument("--ed-start", action=argparse.BooleanOptionalAction,
                    help="MLP/CNN actors start at equal distribution's mean action (default; faithful: no; "
                         "ignored by gcn)")
@@ -215,7 +216,7 @@ def warm_start(state, paths: list[Path], config: A2CConfig, env: AMoDEnv):
             raise ValueError(f"--init {path} was trained with another network or observation (checkpoint vs "
                              f"now): {'; '.join(diff)}")
         fresh = _seed_slice(state, i)
-        seeded.append(fresh.replace(params=checkpoint.load(path, fresh)[0].params))
+        seeded.append(fresh.replace(params=checkpoint.load_params(path, fresh.params)))
     return _stack(seeded)
 
 

@@ -60,6 +60,17 @@ def test_one_checkpoint_starts_every_seed_on_a_larger_city_with_a_fresh_optimise
     assert (np.asarray(run.state.update) == 0).all()
 
 
+def test_a_run_with_a_decaying_learning_rate_starts_one_with_a_constant_rate(tmp_path):
+    """--init takes only the networks: a schedule's optimiser state (one more counter) does not stand in the way."""
+    decayed = tmp_path / "decayed"
+    assert train.main(["--scenario", "grid2x2", *BASE, "--final-lr-fraction", "0", "--out", str(decayed)]) == 0
+    run = _prepare(tmp_path, "--init", str(decayed))
+    for a, b in zip(_leaves(run.state.params), _leaves(checkpoint.load_params(checkpoint.resolve(decayed),
+                                                                               train._seed_slice(run.state, 0).params)),
+                    strict=True):
+        np.testing.assert_array_equal(a[0], b)
+
+
 @pytest.mark.parametrize("extra, message", [
     (["--features", "scale-free"], "env.features: 'paper' vs 'scale_free'"),
     (["--network", "mlp"], "a2c.network: 'gcn' vs 'mlp'"),
