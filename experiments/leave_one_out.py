@@ -102,8 +102,11 @@ def results_name(left_out: list[str], cities: list[str]) -> str:
     ten of them (``--left-out all``), else ``leave_one_out_<a>__<b>...`` (the left-out cities in the given
     order): other folds never overwrite the default table.  The name says only the folds: a run of the
     default folds with another budget, or of the same folds with other ``--cities``, writes over its namesake."""
-    if list(cities) == DEFAULTS["cities"] and list(left_out) in (DEFAULTS["left_out"], DEFAULTS["cities"]):
-        return "leave_one_out" if list(left_out) == DEFAULTS["left_out"] else "leave_one_out_all"
+    if list(cities) == DEFAULTS["cities"]:
+        if list(left_out) == DEFAULTS["left_out"]:
+            return "leave_one_out"
+        if list(left_out) == DEFAULTS["cities"]:
+            return "leave_one_out_all"
     return "leave_one_out_" + "__".join(left_out)
 
 
