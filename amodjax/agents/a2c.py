@@ -434,5 +434,5 @@ def policy_from_checkpoint(path, env: AMoDEnv, scenario: Scenario, mode: ActionM
     meta = checkpoint.load_meta(file)
     config = check_compatible(meta, env, scenario, str(file))
     agent = A2C(config, env)
-    state, _ = checkpoint.load(file, agent.init(jax.random.key(0), scenario))
-    return agent.policy(state.params["actor"], mode), meta
+    params = checkpoint.load_params(file, agent.init(jax.random.key(0), scenario).params)
+    return agent.policy(params["actor"], mode), meta

@@ -390,7 +390,7 @@ def resume(run: Run) -> Run:
                              f"(checkpoint vs now): {'; '.join(diff)}")
     try:
         states = [checkpoint.load(d / checkpoint.LAST, _seed_slice(run.state, i))[0] for i, d in enumerate(run.dirs)]
-        best_actor = [_host(checkpoint.load(d / checkpoint.BEST, _seed_slice(run.state, i))[0].params["actor"])
+        best_actor = [_host(checkpoint.load_params(d / checkpoint.BEST, _seed_slice(run.state, i).params)["actor"])
                       if m["best"]["update"] > 0 else None
                       for i, (d, m) in enumerate(zip(run.dirs, saved, strict=True))]
     except (FileNotFoundError, ValueError) as e:
