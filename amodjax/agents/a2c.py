@@ -50,6 +50,11 @@ from amodjax.core.scenario import Scenario, city, is_stacked
 EPS = float(np.finfo(np.float32).eps)  # the reference's eps in the return standardisation
 
 
+# How discounted returns are standardised before they become the critic's targets: within each
+# episode (the reference; an episode's mean is removed, so only when its rewards came counts, not how
+# much it earned against the batch's other episodes), or over all steps of the update's batch.
+RETURNS = ("episode", "batch")
+
 FAITHFUL = dict(batch=1, actor_lr=1e-3, critic_lr=1e-3, episodes=16_000, max_grad_norm=None,
                 min_concentration=0.0, entropy_coef=0.0, ed_start=False)
 
@@ -73,6 +78,7 @@ class A2CConfig:
     min_concentration: float = 1.0  # added to the actor's softplus output on real regions (the reference: 0)
     entropy_coef: float = 0.0  # actor loss - entropy_coef * sum_t entropy (the reference: 0)
     final_lr_fraction: float = 1.0  # both learning rates decay linearly to this fraction over the run (1: constant)
+    returns: str = "episode"  # standardise discounted returns within each episode (the reference) or over the "batch"
     grid_shape: tuple[int, int] | None = None
     ed_start: bool = True  # MLP/CNN actors start at ED's mean action (amodjax.agents.networks); the GCN ignores it
 
@@ -92,6 +98,8 @@ class A2CConfig:
         for name in ("min_concentration", "entropy_coef"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if self.returns not in RETURNS:
+            raise ValueError(f"returns must be one of {RETURNS}, got {self.returns!r}")
         if not 0 <= self.final_lr_fraction <= 1:
             raise ValueError(f"final_lr_fraction must be in [0, 1], got {self.final_lr_fraction}")
         if self.max_grad_norm is not None and not self.max_grad_norm > 0:
@@ -149,15 +157,35 @@ def _optimizer(lr: float, config: A2CConfig) -> optax.GradientTransformation:
     return adam if clip is None else optax.chain(optax.clip_by_global_norm(clip), adam)
 
 
-def standardized_returns(rewards: jax.Array, gamma: float) -> jax.Array:
-    """Discounted returns (T,) of one episode, standardised as the reference (unbiased std)."""
+def discounted_returns(rewards: jax.Array, gamma: float) -> jax.Array:
+    """Discounted returns (..., T) of rewards (..., T): ``R_t = r_t + gamma R_{t+1}``."""
 
     def back(carry, r):
         carry = r + gamma * carry
         return carry, carry
 
-    _, returns = jax.lax.scan(back, jnp.zeros((), rewards.dtype), rewards, reverse=True)
+    _, returns = jax.lax.scan(back, jnp.zeros(rewards.shape[:-1], rewards.dtype), jnp.moveaxis(rewards, -1, 0),
+                              reverse=True)
+    return jnp.moveaxis(returns, 0, -1)
+
+
+def standardized_returns(rewards: jax.Array, gamma: float) -> jax.Array:
+    """Discounted returns (T,) of one episode, standardised as the reference (unbiased std)."""
+    returns = discounted_returns(rewards, gamma)
     return (returns - returns.mean()) / (returns.std(ddof=1) + EPS)
+
+
+def batch_standardized_returns(rewards: jax.Array, gamma: float, axis_name=None) -> jax.Array:
+    """Discounted returns (B, T) standardised over every step of every episode of the batch (unbiased
+    std), the batch split over the devices of ``axis_name`` when given (the statistics are then global)."""
+    returns = discounted_returns(rewards, gamma)
+    total = jnp.stack([jnp.asarray(returns.size, returns.dtype), returns.sum(), jnp.square(returns).sum()])
+    if axis_name is not None:
+        total = jax.lax.psum(total, axis_name)
+    count, s, s2 = total
+    mean = s / count
+    var = jnp.maximum(s2 - count * mean**2, 0.0) / (count - 1)
+    return (returns - mean) / (jnp.sqrt(var) + EPS)
 
 
 def _record_sample(tr: Transition):
@@ -260,14 +288,15 @@ class A2C:
         return rollout(self.env, self.policy(actor_params, "sample"), key, scenario, _record_sample)
 
     def losses(self, params, obs, actions, rewards, scenario: Scenario):
-        """Reference A2C losses of one episode (summed over steps)."""
-        actor_loss, critic_loss, _ = self.losses_and_diagnostics(params, obs, actions, rewards, scenario)
+        """Reference A2C losses of one episode (summed over steps), returns standardised within it."""
+        returns = standardized_returns(rewards, self.config.gamma)
+        actor_loss, critic_loss, _ = self.losses_and_diagnostics(params, obs, actions, returns, scenario)
         return actor_loss, critic_loss
 
-    def losses_and_diagnostics(self, params, obs, actions, rewards, scenario: Scenario):
-        """(actor loss, critic loss, per-episode diagnostics) of one episode: obs (T, N, F), actions (T, N)."""
+    def losses_and_diagnostics(self, params, obs, actions, returns, scenario: Scenario):
+        """(actor loss, critic loss, per-episode diagnostics) of one episode: obs (T, N, F), actions (T, N),
+        standardised ``returns`` (T,) the critic's targets."""
         mask = scenario.node_mask
-        returns = standardized_returns(rewards, self.config.gamma)
         conc = jax.vmap(lambda o: self.concentration(params["actor"], o, scenario))(obs)  # (T, N)
         dist = MaskedDirichlet(conc, mask)
         log_prob, entropy = dist.log_prob(actions), dist.entropy()  # (T,)
@@ -300,13 +329,17 @@ class A2C:
         batch = keys.shape[0]
         per_episode = 0 if is_stacked(scenario) else None  # vmap axis of the scenario
 
-        def local(params, keys, scenario):
+        def local(params, keys, scenario, axis_name=None):
             obs, actions, rewards, info = jax.vmap(lambda k, s: self.collect(params["actor"], k, s),
                                                    in_axes=(0, per_episode))(keys, scenario)
+            if self.config.returns == "batch":
+                returns = batch_standardized_returns(rewards, self.config.gamma, axis_name)
+            else:
+                returns = jax.vmap(standardized_returns, in_axes=(0, None))(rewards, self.config.gamma)
 
             def total(params):
                 a, c, d = jax.vmap(lambda o, act, r, s: self.losses_and_diagnostics(params, o, act, r, s),
-                                   in_axes=(0, 0, 0, per_episode))(obs, actions, rewards, scenario)
+                                   in_axes=(0, 0, 0, per_episode))(obs, actions, returns, scenario)
                 return (a.sum() + c.sum()) / batch, (a, c, d)
 
             # actor and critic parameters are disjoint, so one gradient of the sum gives both
@@ -322,7 +355,7 @@ class A2C:
         axis = self.episode_sharding.spec[0]
 
         def per_device(params, keys, scenario):
-            grads, stats = local(params, keys, scenario)
+            grads, stats = local(params, keys, scenario, axis)
             return jax.lax.psum(grads, axis), stats
 
         # check_vma off: the solvers' while loops start from constants that the checker would

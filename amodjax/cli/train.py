@@ -51,7 +51,7 @@ from tqdm import tqdm
 
 from amodjax import distributed
 from amodjax.agents import checkpoint
-from amodjax.agents.a2c import A2C, A2CConfig, grid_shape, make_train
+from amodjax.agents.a2c import A2C, RETURNS, A2CConfig, grid_shape, make_train
 from amodjax.agents.networks import KINDS
 from amodjax.cli.options import add_scenario_args, env_config_from_args, scenario_from_args, seed_arg
 from amodjax.configs import differences
@@ -91,6 +91,9 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="actor and critic learning rates fall linearly from their set values (--lr, --actor-lr, "
                         "--critic-lr) to this fraction of them at the run's last update; in [0, 1] (default 1: "
                         "constant)")
+    t.add_argument("--returns", choices=RETURNS,
+                   help="standardise the discounted returns (the critic's targets) within each episode, as the "
+                        "reference (default), or over every step of the update's batch")
     t.add_argument("--ed-start", action=argparse.BooleanOptionalAction,
                    help="MLP/CNN actors start at equal distribution's mean action (default; faithful: no; "
                         "ignored by gcn)")
@@ -140,7 +143,7 @@ def a2c_config(args: argparse.Namespace, scenario: Scenario) -> A2CConfig:
     explicit = dict(episodes=args.episodes, batch=args.batch, actor_lr=args.actor_lr, critic_lr=args.critic_lr,
                     min_concentration=args.min_concentration, max_grad_norm=args.max_grad_norm,
                     entropy_coef=args.entropy_coef, final_lr_fraction=args.final_lr_fraction,
-                    ed_start=args.ed_start)
+                    returns=args.returns, ed_start=args.ed_start)
     overrides = {**lr, **{k: v for k, v in explicit.items() if v is not None}}
     return replace(base, network=args.network, gamma=args.gamma, updates_per_call=args.updates_per_call,
                    grid_shape=grid_shape(scenario) if args.network == "cnn" else None, **overrides)

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from amodjax.agents import checkpoint
-from amodjax.agents.a2c import A2CConfig, grid_shape, make_train, standardized_returns
+from amodjax.agents.a2c import A2CConfig, batch_standardized_returns, grid_shape, make_train, standardized_returns
 from amodjax.cities.synthetic import grid_city
 from amodjax.cli import evaluate, train
 from amodjax.core.env import AMoDEnv
@@ -31,6 +31,23 @@ def test_standardized_returns_match_the_reference_formula():
         returns[t] = acc
     expected = (returns - returns.mean()) / (returns.std(ddof=1) + np.finfo(np.float32).eps)
     np.testing.assert_allclose(np.asarray(standardized_returns(rewards, gamma)), expected, rtol=1e-5)
+
+
+def test_batch_standardized_returns_keep_what_separates_the_episodes():
+    rewards = jnp.array([[3.0, -1.0, 2.0, 5.0], [4.0, 0.0, 3.0, 6.0]])  # the second earns 1 more at every step
+    returns = batch_standardized_returns(rewards, 0.97)
+    flat = np.asarray(returns).ravel()
+    assert flat.mean() == pytest.approx(0.0, abs=1e-6) and flat.std(ddof=1) == pytest.approx(1.0, rel=1e-5)
+    assert (np.asarray(returns[1]) > np.asarray(returns[0])).all()  # the better episode stays better at every step
+    per_episode = jax.vmap(standardized_returns, in_axes=(0, None))(rewards, 0.97)
+    assert not (np.asarray(per_episode[1]) > np.asarray(per_episode[0])).all()  # standardised alone, it does not
+    np.testing.assert_allclose(np.asarray(batch_standardized_returns(rewards[:1], 0.97))[0],
+                               np.asarray(standardized_returns(rewards[0], 0.97)), rtol=1e-5)  # one episode: the same
+
+
+def test_an_unknown_returns_standardisation_is_refused():
+    with pytest.raises(ValueError, match="returns must be one of"):
+        A2CConfig(returns="none")
 
 
 @pytest.mark.parametrize("network", ["mlp", "cnn"])
