@@ -2,7 +2,8 @@
 
     python experiments/leave_one_out.py [--data-dir ../shared/data] [--seeds 3] [--episodes 32000]
                                         [--batch 4] [--target-episodes 16000] [--features scale-free]
-                                        [--left-out CITY ... | --left-out all] [--report-only]
+                                        [--left-out CITY ... | --left-out all] [--returns batch]
+                                        [--report-only]
 
 The ten real cities are the calibrated presets with public data (``zero_shot.REAL_CITIES``; the NYC 4x4
 stand-in is left out, being a reconstruction).  For each left-out city C, A2C-GNN is trained on the
@@ -26,7 +27,10 @@ episodes (``XLA_FLAGS``, unless set already).
 Writes ``experiments/results/leave_one_out.{md,json}``: per left-out city its demand imbalance, the
 gain vs ED of the nine-city policy and of the target-trained one (mean ± std over seeds) and their
 ratio; ``--left-out all`` (of the default ten) writes ``leave_one_out_all.{md,json}`` and other folds
-``leave_one_out_<a>__<b>....{md,json}`` (:func:`results_name`).  Training runs go to ``runs/leave_one_out/``.
+``leave_one_out_<a>__<b>....{md,json}`` (:func:`results_name`); with ``--returns batch`` (both policies'
+returns standardised over each update's batch, not within each episode: ``train.py --returns``) the name
+ends in ``_returns_batch``.  Training runs go to ``runs/leave_one_out/`` (give another ``--runs`` for
+``--returns batch``).
 """
 
 from __future__ import annotations
@@ -57,13 +61,15 @@ from zero_shot import (  # noqa: E402
 )
 from zero_shot import gain as pct  # noqa: E402
 
+from amodjax.agents.a2c import RETURNS  # noqa: E402
 from amodjax.cli import train  # noqa: E402
 from amodjax.core.scenario import ScenarioError  # noqa: E402
 
 LEFT_OUT = ("nyc_brooklyn", "shenzhen_downtown_west", "chicago", "rome")  # see the docstring: the budget
 DEFAULTS = {"seeds": 3, "episodes": 32_000, "batch": 4, "target_episodes": 16_000, "features": "scale-free",
-            "cities": list(REAL_CITIES), "left_out": list(LEFT_OUT)}
+            "returns": "episode", "cities": list(REAL_CITIES), "left_out": list(LEFT_OUT)}
 
+RETURNS_TEXT = {"episode": "within each episode", "batch": "over each update's batch"}
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "experiments" / "results"
 
@@ -77,7 +83,8 @@ def train_on(cities: list[str], out: Path, args, left_out: bool) -> Path:
         return check_budget(out, episodes)
     budget = ["--episodes", str(episodes)] + (["--batch", str(args.batch)] if left_out else [])
     rc = train.main(["--scenario", *cities, "--data-dir", str(args.data_dir), "--features", args.features,
-                     *budget, "--seeds", str(args.seeds), "--out", str(out), "--overwrite", "--no-progress",
+                     "--returns", args.returns, *budget, "--seeds", str(args.seeds), "--out", str(out), "--overwrite",
+                     "--no-progress",
                      "--eval-episodes", "10"])  # train.py's own final check; the table's evaluation is below
     if rc != 0:
         raise SystemExit(f"training on {' '.join(cities)} failed with exit code {rc}")
@@ -97,17 +104,19 @@ def resolve_left_out(left_out: list[str], cities: list[str]) -> list[str]:
     return list(left_out)
 
 
-def results_name(left_out: list[str], cities: list[str]) -> str:
+def results_name(left_out: list[str], cities: list[str], returns: str = DEFAULTS["returns"]) -> str:
     """``leave_one_out`` for the default four folds of the default ten cities, ``leave_one_out_all`` for all
     ten of them (``--left-out all``), else ``leave_one_out_<a>__<b>...`` (the left-out cities in the given
-    order): other folds never overwrite the default table.  The name says only the folds: a run of the
-    default folds with another budget, or of the same folds with other ``--cities``, writes over its namesake."""
+    order): other folds never overwrite the default table; ``_returns_<returns>`` is appended when the returns
+    are not standardised as the reference's.  The name says only those: a run of the default folds with another
+    budget, or of the same folds with other ``--cities``, writes over its namesake."""
+    suffix = "" if returns == DEFAULTS["returns"] else f"_returns_{returns}"
     if list(cities) == DEFAULTS["cities"]:
         if list(left_out) == DEFAULTS["left_out"]:
-            return "leave_one_out"
+            return "leave_one_out" + suffix
         if list(left_out) == DEFAULTS["cities"]:
-            return "leave_one_out_all"
-    return "leave_one_out_" + "__".join(left_out)
+            return "leave_one_out_all" + suffix
+    return "leave_one_out_" + "__".join(left_out) + suffix
 
 
 def city_row(city: str, rewards: dict, imbalance: float) -> dict:
@@ -135,7 +144,9 @@ def report(rows: list[dict], args, runtime_s: float, train_s: float, profiles: d
     command = "python experiments/leave_one_out.py" + command_options(args, DEFAULTS)
     return "\n".join([
         f"Leave-one-out over {len(args.cities)} real cities, {len(rows)} of them left out in turn: A2C-GNN trained on "
-        f"the other {trained_on} together (features {args.features}, {args.seeds} seeds x {args.episodes} episodes, "
+        f"the other {trained_on} together (features {args.features}, returns standardised "
+        f"{RETURNS_TEXT[args.returns]}, "
+        f"{args.seeds} seeds x {args.episodes} episodes, "
         f"batch {args.batch}, round-robin over the cities) vs trained on the left-out city alone "
         f"({args.target_episodes} episodes); {EVAL_EPISODES} held-out demand seeds, paired with ED; mean ± std over "
         "seeds.", "", *lines, "",
@@ -155,6 +166,9 @@ def main() -> None:
     p.add_argument("--target-episodes", type=int, default=DEFAULTS["target_episodes"],
                    help="training episodes per seed, one-city runs")
     p.add_argument("--features", default=DEFAULTS["features"], choices=["paper", "scale-free"])
+    p.add_argument("--returns", default=DEFAULTS["returns"], choices=RETURNS,
+                   help="how both policies standardise their returns (train.py --returns; default: within each "
+                        "episode, as the reference)")
     p.add_argument("--cities", nargs="+", default=DEFAULTS["cities"], help="the cities (default: the ten)")
     p.add_argument("--left-out", nargs="+", default=DEFAULTS["left_out"], metavar="CITY",
                    help=f"the cities left out in turn, among --cities, or 'all' (default: {' '.join(LEFT_OUT)})")
@@ -182,7 +196,7 @@ def main() -> None:
     text = report(rows, args, runtime, train_s, profiles)
     print("\n" + text)
     RESULTS.mkdir(parents=True, exist_ok=True)
-    name = results_name(left_out, args.cities)
+    name = results_name(left_out, args.cities, args.returns)
     (RESULTS / f"{name}.md").write_text(text)
     doc = {"rows": rows, "args": {k: str(v) for k, v in vars(args).items()}, "runtime_s": runtime, "train_s": train_s}
     (RESULTS / f"{name}.json").write_text(json.dumps(doc, indent=2))

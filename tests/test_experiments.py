@@ -102,6 +102,8 @@ def test_leave_one_out_names_its_results_by_the_folds(monkeypatch):
     assert name(leave_one_out.resolve_left_out(["all"], ten), ten) == "leave_one_out_all"
     assert name(["rome", "chicago"], ten) == "leave_one_out_rome__chicago"
     assert name(["a", "b", "c"], ["a", "b", "c"]) == "leave_one_out_a__b__c"  # other cities: named by the folds
+    assert name(leave_one_out.DEFAULTS["left_out"], ten, "batch") == "leave_one_out_returns_batch"
+    assert name(["rome"], ten, "batch") == "leave_one_out_rome_returns_batch"
 
 
 def test_zero_shot_names_its_results_and_refuses_a_repeated_pair(monkeypatch):
