@@ -48,6 +48,7 @@ import numpy as np  # noqa: E402
 from zero_shot import (  # noqa: E402
     EVAL_EPISODES,
     REAL_CITIES,
+    RETURNS_TEXT,
     WITHIN_PCT,
     check_budget,
     command_options,
@@ -69,7 +70,6 @@ LEFT_OUT = ("nyc_brooklyn", "shenzhen_downtown_west", "chicago", "rome")  # see 
 DEFAULTS = {"seeds": 3, "episodes": 32_000, "batch": 4, "target_episodes": 16_000, "features": "scale-free",
             "returns": "episode", "cities": list(REAL_CITIES), "left_out": list(LEFT_OUT)}
 
-RETURNS_TEXT = {"episode": "within each episode", "batch": "over each update's batch"}
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "experiments" / "results"
 
@@ -80,7 +80,7 @@ def train_on(cities: list[str], out: Path, args, left_out: bool) -> Path:
     With --report-only, check that the run in ``out`` was trained with that budget."""
     episodes = args.episodes if left_out else args.target_episodes
     if args.report_only:
-        return check_budget(out, episodes)
+        return check_budget(out, episodes, args.returns)
     budget = ["--episodes", str(episodes)] + (["--batch", str(args.batch)] if left_out else [])
     rc = train.main(["--scenario", *cities, "--data-dir", str(args.data_dir), "--features", args.features,
                      "--returns", args.returns, *budget, "--seeds", str(args.seeds), "--out", str(out), "--overwrite",

@@ -1,7 +1,8 @@
 """Inter-city zero-shot transfer (paper Tables I-II, last row): a GCN policy trained on one city, run on another.
 
     python experiments/zero_shot.py [--seeds 3] [--episodes 16000] [--data-dir ../shared/data]
-                                    [--features paper scale_free] [--pairs A:B ...] [--report-only]
+                                    [--features paper scale_free] [--pairs A:B ...] [--returns batch]
+                                    [--report-only]
 
 For each pair of cities (both directions; default: nyc_brooklyn <-> shenzhen_downtown_west, two
 real cities, and the NYC 4x4 stand-in <-> grid4x4, a reconstruction and a synthetic city), A2C-GNN is trained
@@ -18,7 +19,9 @@ issue 9's target is met: the transferred policy above ED on every seed, and, bet
 cities, within 3% of the target-trained policy (for other pairs the gap is reported only).  A second
 table gives each city's demand profile (``amodjax.core.scenario.demand_profile``): how imbalanced its
 demand is and the range of its revenue feature, which a policy trained on another city never saw.
-Other ``--pairs`` write ``zero_shot_<a>-<b>[__<c>-<d>...].md`` and ``.json`` instead (:func:`results_name`).
+Other ``--pairs`` write ``zero_shot_<a>-<b>[__<c>-<d>...].md`` and ``.json`` instead (:func:`results_name`);
+``--returns batch`` (every policy's returns standardised over each update's batch, ``train.py --returns``)
+appends ``_returns_batch`` to the name (give it another ``--runs`` too).
 Training runs go to ``runs/zero_shot/<features>/<city>``, shared by every pair a city is in (a run of
 other pairs retrains it, deterministically: the same checkpoints on the same machine and devices);
 the evaluations to ``runs/zero_shot/<features>/on_<target>__<a>-<b>.json``.  ``--report-only``
@@ -36,6 +39,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
+from amodjax.agents.a2c import RETURNS
 from amodjax.cities import load_scenario
 from amodjax.cli import evaluate, train
 from amodjax.core.scenario import ScenarioError, demand_profile
@@ -47,28 +51,37 @@ PAIRS = [("nyc_brooklyn", "shenzhen_downtown_west"), ("nyc4x4", "grid4x4")]
 REAL_CITIES = ("chicago", "nyc_brooklyn", "nyc_man_north", "nyc_man_south", "rome", "san_francisco",
                "shenzhen_baoan", "shenzhen_downtown_east", "shenzhen_downtown_west", "washington_dc")
 FEATURES = ["paper", "scale_free"]  # both node-feature choices, by default
-DEFAULTS = {"seeds": 3, "episodes": 16_000, "features": FEATURES, "pairs": PAIRS}  # as typed when left out
+DEFAULTS = {"seeds": 3, "episodes": 16_000, "features": FEATURES, "pairs": PAIRS,  # as typed when left out
+            "returns": "episode"}
 EVAL_SEED, EVAL_EPISODES = 1_000_000, 50  # train.py's held-out evaluation demand seeds
+RETURNS_TEXT = {"episode": "within each episode", "batch": "over each update's batch"}
 WITHIN_PCT = 3.0  # issue 9: zero-shot within 3% of the policy trained on the target
 
 
-def check_budget(out: Path, episodes: int) -> Path:
-    """``out``, a run of ``episodes`` per seed (its ``summary.json``); SystemExit naming the difference if not,
-    so that ``--report-only`` never reports runs of another budget under this one's."""
+def check_budget(out: Path, episodes: int, returns: str = "episode") -> Path:
+    """``out``, a run of ``episodes`` per seed (its ``summary.json``) whose returns were standardised as
+    ``returns`` says (``train.py --returns``, in its seeds' configuration; runs from before the option: per
+    episode); SystemExit naming the difference if not, so that ``--report-only`` never reports runs of another
+    budget or objective under this one's."""
     trained = json.loads((out / "summary.json").read_text())["episodes"]
     if trained != episodes:
         raise SystemExit(f"{out} was trained for {trained} episodes, not the {episodes} this report would say: "
                          "re-train it (run without --report-only) or pass its budget")
+    for seed in sorted(out.glob("seed_*/summary.json")):
+        used = json.loads(seed.read_text())["config"]["a2c"].get("returns", "episode")
+        if used != returns:
+            raise SystemExit(f"{seed.parent} standardised its returns by {used!r}, not {returns!r}: re-train it "
+                             "(run without --report-only) or pass its --returns")
     return out
 
 
 def train_city(city: str, features: str, args, runs: Path) -> Path:
     out = runs / features / city
     if args.report_only:
-        return check_budget(out, args.episodes)
+        return check_budget(out, args.episodes, args.returns)
     rc = train.main(["--scenario", city, "--data-dir", str(args.data_dir), "--features", features,
-                     "--episodes", str(args.episodes), "--seeds", str(args.seeds), "--out", str(out),
-                     "--overwrite", "--no-progress"])
+                     "--returns", args.returns, "--episodes", str(args.episodes), "--seeds", str(args.seeds),
+                     "--out", str(out), "--overwrite", "--no-progress"])
     if rc != 0:
         raise SystemExit(f"training {city} ({features}) failed with exit code {rc}")
     return out
@@ -133,9 +146,11 @@ def command_options(args, defaults: dict) -> str:
     return options
 
 
-def results_name(pairs) -> str:
-    """``zero_shot`` for the default pairs, else ``zero_shot_<a>-<b>[__<c>-<d>...]`` (pairs in the given order)."""
-    return "zero_shot" if list(pairs) == PAIRS else "zero_shot_" + "__".join(f"{a}-{b}" for a, b in pairs)
+def results_name(pairs, returns: str = "episode") -> str:
+    """``zero_shot`` for the default pairs, else ``zero_shot_<a>-<b>[__<c>-<d>...]`` (pairs in the given order);
+    ``_returns_<returns>`` appended when the returns are not standardised per episode, as the reference's."""
+    name = "zero_shot" if list(pairs) == PAIRS else "zero_shot_" + "__".join(f"{a}-{b}" for a, b in pairs)
+    return name if returns == DEFAULTS["returns"] else f"{name}_returns_{returns}"
 
 
 def runtime_line(runtime_s: float, train_s: float, command: str, report_only: bool) -> str:
@@ -181,6 +196,9 @@ def main() -> None:
     p.add_argument("--pairs", nargs="+", type=pair_arg, default=DEFAULTS["pairs"], metavar="A:B",
                    help="pairs of cities, each run both ways (default: nyc_brooklyn:shenzhen_downtown_west "
                         "nyc4x4:grid4x4)")
+    p.add_argument("--returns", default=DEFAULTS["returns"], choices=RETURNS,
+                   help="how every policy standardises its returns (train.py --returns; default: within each "
+                        "episode, as the reference)")
     p.add_argument("--runs", type=Path, default=ROOT / "runs" / "zero_shot")
     p.add_argument("--report-only", action="store_true", help="evaluate the runs already in --runs")
     args = p.parse_args()
@@ -223,7 +241,8 @@ def main() -> None:
     train_s = sum(json.loads((run / "summary.json").read_text())["wall_s"] for run in trained_runs.values())
     command = "python experiments/zero_shot.py" + command_options(args, DEFAULTS)
     table = "\n".join([
-        f"Zero-shot transfer of A2C-GNN ({args.seeds} training seeds x {args.episodes} episodes per city; "
+        f"Zero-shot transfer of A2C-GNN ({args.seeds} training seeds x {args.episodes} episodes per city, returns "
+        f"standardised {RETURNS_TEXT[args.returns]}; "
         f"{EVAL_EPISODES} held-out demand seeds, paired; reward gain vs ED, mean ± std over seeds).",
         "",
         "| features | trained on -> run on | transferred vs ED | trained on the target vs ED | "
@@ -235,7 +254,7 @@ def main() -> None:
         *profile_lines(profiles), "", runtime_line(runtime, train_s, command, args.report_only), ""])
     print("\n" + table)
     RESULTS.mkdir(parents=True, exist_ok=True)
-    name = results_name(pairs)
+    name = results_name(pairs, args.returns)
     (RESULTS / f"{name}.md").write_text(table)
     (RESULTS / f"{name}.json").write_text(json.dumps({"seeds": args.seeds, "episodes": args.episodes,
                                                       "report_only": args.report_only, "runtime_s": runtime,

@@ -111,6 +111,7 @@ def test_zero_shot_names_its_results_and_refuses_a_repeated_pair(monkeypatch):
     assert zero_shot.results_name(zero_shot.PAIRS) == "zero_shot"
     assert zero_shot.results_name([("nyc_brooklyn", "chicago")]) == "zero_shot_nyc_brooklyn-chicago"
     assert (zero_shot.results_name([("a_b", "c"), ("d", "e_f")]) == "zero_shot_a_b-c__d-e_f")
+    assert zero_shot.results_name(zero_shot.PAIRS, "batch") == "zero_shot_returns_batch"
     assert zero_shot.repeated_pairs([("a", "b"), ("c", "d"), ("b", "a"), ("a", "b")]) == ["b:a", "a:b"]
     assert zero_shot.repeated_pairs(zero_shot.PAIRS) == []
     line = zero_shot.runtime_line(60.0, 1500.0, "python experiments/zero_shot.py", report_only=True)
@@ -125,12 +126,19 @@ def test_zero_shot_names_its_results_and_refuses_a_repeated_pair(monkeypatch):
     assert zero_shot.command_options(args, zero_shot.DEFAULTS) == " --seeds 5 --pairs nyc_brooklyn:chicago"
 
 
-def test_a_report_only_run_refuses_runs_of_another_budget(monkeypatch, tmp_path):
+def test_a_report_only_run_refuses_runs_of_another_budget_or_returns(monkeypatch, tmp_path):
     zero_shot = _import_experiment(monkeypatch, "zero_shot")
     (tmp_path / "summary.json").write_text('{"episodes": 100, "wall_s": 1.0}')
     assert zero_shot.check_budget(tmp_path, 100) == tmp_path
     with pytest.raises(SystemExit, match="trained for 100 episodes, not the 200"):
         zero_shot.check_budget(tmp_path, 200)
+    (tmp_path / "seed_0").mkdir()  # a seed's configuration from before train.py --returns: per episode
+    (tmp_path / "seed_0" / "summary.json").write_text('{"config": {"a2c": {"episodes": 100}}}')
+    assert zero_shot.check_budget(tmp_path, 100) == tmp_path
+    with pytest.raises(SystemExit, match="standardised its returns by 'episode', not 'batch'"):
+        zero_shot.check_budget(tmp_path, 100, "batch")
+    (tmp_path / "seed_0" / "summary.json").write_text('{"config": {"a2c": {"returns": "batch"}}}')
+    assert zero_shot.check_budget(tmp_path, 100, "batch") == tmp_path
 
 
 def test_zero_shot_refuses_an_unknown_city_before_training():
