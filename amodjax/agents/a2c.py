@@ -52,7 +52,9 @@ EPS = float(np.finfo(np.float32).eps)  # the reference's eps in the return stand
 
 # How discounted returns are standardised before they become the critic's targets: within each
 # episode (the reference; an episode's mean is removed, so only when its rewards came counts, not how
-# much it earned against the batch's other episodes), or over all steps of the update's batch.
+# much it earned against the batch's other episodes), or over all steps of the update's batch, each
+# episode's rewards first divided by its city's expected revenue per step (which changes nothing on one
+# city, and puts the cities of a multi-city batch on one scale).
 RETURNS = ("episode", "batch")
 
 FAITHFUL = dict(batch=1, actor_lr=1e-3, critic_lr=1e-3, episodes=16_000, max_grad_norm=None,
@@ -173,6 +175,13 @@ def standardized_returns(rewards: jax.Array, gamma: float) -> jax.Array:
     """Discounted returns (T,) of one episode, standardised as the reference (unbiased std)."""
     returns = discounted_returns(rewards, gamma)
     return (returns - returns.mean()) / (returns.std(ddof=1) + EPS)
+
+
+def revenue_per_step(scenario: Scenario) -> jax.Array:
+    """The city's expected trip revenue per step, ``sum lambda_ij p_ij`` over the horizon's steps: () for one
+    city, (B,) for per-episode cities.  A reward scale for standardising several cities' returns together."""
+    revenue = scenario.expected_revenue  # (..., H, N)
+    return jnp.maximum(revenue.sum((-2, -1)) / revenue.shape[-2], 1e-30)
 
 
 def batch_standardized_returns(rewards: jax.Array, gamma: float, axis_name=None) -> jax.Array:
@@ -332,8 +341,10 @@ class A2C:
         def local(params, keys, scenario, axis_name=None):
             obs, actions, rewards, info = jax.vmap(lambda k, s: self.collect(params["actor"], k, s),
                                                    in_axes=(0, per_episode))(keys, scenario)
-            if self.config.returns == "batch":
-                returns = batch_standardized_returns(rewards, self.config.gamma, axis_name)
+            if self.config.returns == "batch":  # in units of each city's revenue, so that cities share one scale
+                scale = revenue_per_step(scenario)
+                scale = scale if per_episode is None else scale[:, None]
+                returns = batch_standardized_returns(rewards / scale, self.config.gamma, axis_name)
             else:
                 returns = jax.vmap(standardized_returns, in_axes=(0, None))(rewards, self.config.gamma)
 

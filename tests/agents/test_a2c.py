@@ -12,7 +12,14 @@ import numpy as np
 import pytest
 
 from amodjax.agents import checkpoint
-from amodjax.agents.a2c import A2CConfig, batch_standardized_returns, grid_shape, make_train, standardized_returns
+from amodjax.agents.a2c import (
+    A2CConfig,
+    batch_standardized_returns,
+    grid_shape,
+    make_train,
+    revenue_per_step,
+    standardized_returns,
+)
 from amodjax.cities.synthetic import grid_city
 from amodjax.cli import evaluate, train
 from amodjax.core.env import AMoDEnv
@@ -43,6 +50,17 @@ def test_batch_standardized_returns_keep_what_separates_the_episodes():
     assert not (np.asarray(per_episode[1]) > np.asarray(per_episode[0])).all()  # standardised alone, it does not
     np.testing.assert_allclose(np.asarray(batch_standardized_returns(rewards[:1], 0.97))[0],
                                np.asarray(standardized_returns(rewards[0], 0.97)), rtol=1e-5)  # one episode: the same
+
+
+def test_revenue_per_step_puts_stacked_cities_on_one_scale():
+    """Batch returns divide each episode's rewards by its city's revenue per step: a city whose prices are
+    ten times another's has ten times the scale, one city a scalar."""
+    from amodjax.core.scenario import stack
+
+    rich = CITY.replace(expected_revenue=10 * CITY.expected_revenue)
+    scales = np.asarray(revenue_per_step(stack([CITY, rich])))
+    assert scales.shape == (2,) and scales[1] == pytest.approx(10 * scales[0], rel=1e-6) and scales[0] > 0
+    assert np.asarray(revenue_per_step(CITY)).shape == ()
 
 
 def test_an_unknown_returns_standardisation_is_refused():

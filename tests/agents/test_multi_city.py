@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 
 import jax
@@ -20,8 +21,9 @@ B = grid_city(2, 3, steps=4, vehicles_per_region=4, seed=1)
 CONFIG = A2CConfig(episodes=8, batch=2, updates_per_call=2)
 
 
-def test_two_copies_of_a_city_train_exactly_like_the_city():
-    _, init, chunk = make_train(CONFIG, AMoDEnv())
+@pytest.mark.parametrize("returns", ["episode", "batch"])
+def test_two_copies_of_a_city_train_exactly_like_the_city(returns):
+    _, init, chunk = make_train(dataclasses.replace(CONFIG, returns=returns), AMoDEnv())
     alone, _ = chunk(init(jax.random.key(3), A), A)
     twice, metrics = chunk(init(jax.random.key(3), stack([A, A])), stack([A, A]))
     for x, y in zip(jax.tree.leaves(alone.params), jax.tree.leaves(twice.params), strict=True):
