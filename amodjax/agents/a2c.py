@@ -22,6 +22,12 @@ vehicles back).  The default therefore adds ``min_concentration = 1`` to the act
 bounded density, no underflow; a region at the floor still gets a share < 0.1%, i.e. no vehicles,
 so nothing is lost in expressiveness) and halves the learning rate to 5e-4.
 
+Returns (``A2CConfig.returns``): standardised within each episode by default, as the reference; that
+drops how much an episode earned against the others, and training drifts late on several cities
+(Rome, Brooklyn, Chicago).  ``"batch"`` standardises over every step of the update's episodes (each in
+units of its city's revenue per step), which kept the last checkpoints near the best ones there
+(``benchmarks/RESULTS.md`` §3).
+
 Faithful mode (:meth:`A2CConfig.faithful`, the paper's algorithm exactly): ``batch=1``,
 ``actor_lr=critic_lr=1e-3``, no concentration floor, no clipping, no entropy bonus, 16,000 episodes.
 """
