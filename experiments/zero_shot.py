@@ -54,7 +54,8 @@ FEATURES = ["paper", "scale_free"]  # both node-feature choices, by default
 DEFAULTS = {"seeds": 3, "episodes": 16_000, "features": FEATURES, "pairs": PAIRS,  # as typed when left out
             "returns": "episode"}
 EVAL_SEED, EVAL_EPISODES = 1_000_000, 50  # train.py's held-out evaluation demand seeds
-RETURNS_TEXT = {"episode": "within each episode", "batch": "over each update's batch"}
+RETURNS_TEXT = {"episode": "within each episode", "batch": "over each update's batch",
+                "ed": "over each update's batch, of the rewards minus ED's on the same demand"}
 WITHIN_PCT = 3.0  # issue 9: zero-shot within 3% of the policy trained on the target
 
 

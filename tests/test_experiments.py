@@ -112,6 +112,9 @@ def test_zero_shot_names_its_results_and_refuses_a_repeated_pair(monkeypatch):
     assert zero_shot.results_name([("nyc_brooklyn", "chicago")]) == "zero_shot_nyc_brooklyn-chicago"
     assert (zero_shot.results_name([("a_b", "c"), ("d", "e_f")]) == "zero_shot_a_b-c__d-e_f")
     assert zero_shot.results_name(zero_shot.PAIRS, "batch") == "zero_shot_returns_batch"
+    from amodjax.agents.a2c import RETURNS
+
+    assert set(zero_shot.RETURNS_TEXT) == set(RETURNS)  # every --returns choice has its words in the tables
     assert zero_shot.repeated_pairs([("a", "b"), ("c", "d"), ("b", "a"), ("a", "b")]) == ["b:a", "a:b"]
     assert zero_shot.repeated_pairs(zero_shot.PAIRS) == []
     line = zero_shot.runtime_line(60.0, 1500.0, "python experiments/zero_shot.py", report_only=True)

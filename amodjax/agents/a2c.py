@@ -26,7 +26,8 @@ Returns (``A2CConfig.returns``): standardised within each episode by default, as
 drops how much an episode earned against the others, and training drifts late on several cities
 (Rome, Brooklyn, Chicago).  ``"batch"`` standardises over every step of the update's episodes (each in
 units of its city's revenue per step), which kept the last checkpoints near the best ones there
-(``benchmarks/RESULTS.md`` §3).
+(``benchmarks/RESULTS.md`` §3).  ``"ed"`` does the same with the rewards minus ED's on the episode's
+own demand draw: a baseline that no action changes (demand is exogenous), paired, and free of a city's level.
 
 Faithful mode (:meth:`A2CConfig.faithful`, the paper's algorithm exactly): ``batch=1``,
 ``actor_lr=critic_lr=1e-3``, no concentration floor, no clipping, no entropy bonus, 16,000 episodes.
@@ -60,8 +61,9 @@ EPS = float(np.finfo(np.float32).eps)  # the reference's eps in the return stand
 # episode (the reference; an episode's mean is removed, so only when its rewards came counts, not how
 # much it earned against the batch's other episodes), or over all steps of the update's batch, each
 # episode's rewards first divided by its city's expected revenue per step (which changes nothing on one
-# city, and puts the cities of a multi-city batch on one scale).
-RETURNS = ("episode", "batch")
+# city, and puts the cities of a multi-city batch on one scale); "ed" as "batch" on the rewards minus
+# those of ED on the same demand draw (a baseline independent of the actions: demand is exogenous).
+RETURNS = ("episode", "batch", "ed")
 
 FAITHFUL = dict(batch=1, actor_lr=1e-3, critic_lr=1e-3, episodes=16_000, max_grad_norm=None,
                 min_concentration=0.0, entropy_coef=0.0, ed_start=False)
@@ -86,7 +88,7 @@ class A2CConfig:
     min_concentration: float = 1.0  # added to the actor's softplus output on real regions (the reference: 0)
     entropy_coef: float = 0.0  # actor loss - entropy_coef * sum_t entropy (the reference: 0)
     final_lr_fraction: float = 1.0  # both learning rates decay linearly to this fraction over the run (1: constant)
-    returns: str = "episode"  # standardise discounted returns within each episode (the reference) or over the "batch"
+    returns: str = "episode"  # standardise returns within each episode (the reference), over the "batch", or "ed"
     grid_shape: tuple[int, int] | None = None
     ed_start: bool = True  # MLP/CNN actors start at ED's mean action (amodjax.agents.networks); the GCN ignores it
 
@@ -302,6 +304,12 @@ class A2C:
         """One episode with sampled actions: obs (T, N, F), actions (T, N), rewards (T,), info."""
         return rollout(self.env, self.policy(actor_params, "sample"), key, scenario, _record_sample)
 
+    def ed_rewards(self, key: jax.Array, scenario: Scenario) -> jax.Array:
+        """Rewards (T,) of ED on episode ``key``'s demand draw (the same as the policy's episode of that key)."""
+        from amodjax.policies.heuristics import equal_distribution  # (policies import the agents)
+
+        return rollout(self.env, equal_distribution, key, scenario, lambda tr: tr.reward)
+
     def losses(self, params, obs, actions, rewards, scenario: Scenario):
         """Reference A2C losses of one episode (summed over steps), returns standardised within it."""
         returns = standardized_returns(rewards, self.config.gamma)
@@ -347,10 +355,14 @@ class A2C:
         def local(params, keys, scenario, axis_name=None):
             obs, actions, rewards, info = jax.vmap(lambda k, s: self.collect(params["actor"], k, s),
                                                    in_axes=(0, per_episode))(keys, scenario)
-            if self.config.returns == "batch":  # in units of each city's revenue, so that cities share one scale
+            if self.config.returns == "ed":  # what the episode earned beyond ED under the same demand
+                rewards_over_ed = rewards - jax.vmap(self.ed_rewards, in_axes=(0, per_episode))(keys, scenario)
+            else:
+                rewards_over_ed = rewards
+            if self.config.returns in ("batch", "ed"):  # in units of each city's revenue: cities share one scale
                 scale = revenue_per_step(scenario)
                 scale = scale if per_episode is None else scale[:, None]
-                returns = batch_standardized_returns(rewards / scale, self.config.gamma, axis_name)
+                returns = batch_standardized_returns(rewards_over_ed / scale, self.config.gamma, axis_name)
             else:
                 returns = jax.vmap(standardized_returns, in_axes=(0, None))(rewards, self.config.gamma)
 

@@ -93,7 +93,8 @@ def parse_args(argv=None) -> argparse.Namespace:
                         "constant)")
     t.add_argument("--returns", choices=RETURNS,
                    help="standardise the discounted returns (the critic's targets) within each episode, as the "
-                        "reference (default), or over every step of the update's batch")
+                        "reference (default), or over every step of the update's batch; 'ed': as 'batch', of the "
+                        "rewards minus ED's on the same demand draw (an extra ED rollout per episode)")
     t.add_argument("--ed-start", action=argparse.BooleanOptionalAction,
                    help="MLP/CNN actors start at equal distribution's mean action (default; faithful: no; "
                         "ignored by gcn)")

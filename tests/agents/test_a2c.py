@@ -63,6 +63,20 @@ def test_revenue_per_step_puts_stacked_cities_on_one_scale():
     assert np.asarray(revenue_per_step(CITY)).shape == ()
 
 
+def test_the_ed_baseline_is_ed_on_the_episodes_own_demand():
+    """returns="ed" subtracts ED's rewards on the same key: the same requests at every step, ED's flows."""
+    from amodjax.core.episode import rollout
+    from amodjax.policies import equal_distribution
+
+    agent, init, _ = make_train(dataclasses.replace(TINY, returns="ed"), AMoDEnv())
+    actor = init(jax.random.key(0), CITY).params["actor"]
+    key = jax.random.key(7)
+    trained = rollout(agent.env, agent.policy(actor, "sample"), key, CITY, lambda tr: tr.info["requests"])
+    ed = rollout(agent.env, equal_distribution, key, CITY, lambda tr: (tr.info["requests"], tr.reward))
+    np.testing.assert_array_equal(np.asarray(trained), np.asarray(ed[0]))
+    np.testing.assert_array_equal(np.asarray(agent.ed_rewards(key, CITY)), np.asarray(ed[1]))
+
+
 def test_an_unknown_returns_standardisation_is_refused():
     with pytest.raises(ValueError, match="returns must be one of"):
         A2CConfig(returns="none")

@@ -21,7 +21,7 @@ B = grid_city(2, 3, steps=4, vehicles_per_region=4, seed=1)
 CONFIG = A2CConfig(episodes=8, batch=2, updates_per_call=2)
 
 
-@pytest.mark.parametrize("returns", ["episode", "batch"])
+@pytest.mark.parametrize("returns", ["episode", "batch", "ed"])
 def test_two_copies_of_a_city_train_exactly_like_the_city(returns):
     _, init, chunk = make_train(dataclasses.replace(CONFIG, returns=returns), AMoDEnv())
     alone, _ = chunk(init(jax.random.key(3), A), A)
