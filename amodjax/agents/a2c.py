@@ -310,6 +310,20 @@ class A2C:
 
         return rollout(self.env, equal_distribution, key, scenario, lambda tr: tr.reward)
 
+    def critic_targets(self, rewards: jax.Array, keys: jax.Array, scenario: Scenario, axis_name=None) -> jax.Array:
+        """The critic's targets (B, T) for the episodes ``keys`` (B,) and their ``rewards`` (B, T): discounted
+        returns standardised as ``config.returns`` says (``scenario``: one city, or per-episode cities;
+        ``axis_name``: the devices the batch is split over)."""
+        cfg = self.config
+        if cfg.returns == "episode":
+            return jax.vmap(standardized_returns, in_axes=(0, None))(rewards, cfg.gamma)
+        per_episode = 0 if is_stacked(scenario) else None
+        if cfg.returns == "ed":  # what each episode earned beyond ED under the same demand
+            rewards = rewards - jax.vmap(self.ed_rewards, in_axes=(0, per_episode))(keys, scenario)
+        scale = revenue_per_step(scenario)  # in units of each city's revenue: the cities share one scale
+        scale = scale if per_episode is None else scale[:, None]
+        return batch_standardized_returns(rewards / scale, cfg.gamma, axis_name)
+
     def losses(self, params, obs, actions, rewards, scenario: Scenario):
         """Reference A2C losses of one episode (summed over steps), returns standardised within it."""
         returns = standardized_returns(rewards, self.config.gamma)
@@ -355,16 +369,7 @@ class A2C:
         def local(params, keys, scenario, axis_name=None):
             obs, actions, rewards, info = jax.vmap(lambda k, s: self.collect(params["actor"], k, s),
                                                    in_axes=(0, per_episode))(keys, scenario)
-            if self.config.returns == "ed":  # what the episode earned beyond ED under the same demand
-                rewards_over_ed = rewards - jax.vmap(self.ed_rewards, in_axes=(0, per_episode))(keys, scenario)
-            else:
-                rewards_over_ed = rewards
-            if self.config.returns in ("batch", "ed"):  # in units of each city's revenue: cities share one scale
-                scale = revenue_per_step(scenario)
-                scale = scale if per_episode is None else scale[:, None]
-                returns = batch_standardized_returns(rewards_over_ed / scale, self.config.gamma, axis_name)
-            else:
-                returns = jax.vmap(standardized_returns, in_axes=(0, None))(rewards, self.config.gamma)
+            returns = self.critic_targets(rewards, keys, scenario, axis_name)
 
             def total(params):
                 a, c, d = jax.vmap(lambda o, act, r, s: self.losses_and_diagnostics(params, o, act, r, s),
