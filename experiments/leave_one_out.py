@@ -2,7 +2,7 @@
 
     python experiments/leave_one_out.py [--data-dir ../shared/data] [--seeds 3] [--episodes 32000]
                                         [--batch 4] [--target-episodes 16000] [--features scale-free]
-                                        [--left-out CITY ... | --left-out all] [--returns batch]
+                                        [--left-out CITY ... | --left-out all] [--returns batch|ed]
                                         [--report-only]
 
 The ten real cities are the calibrated presets with public data (``zero_shot.REAL_CITIES``; the NYC 4x4
@@ -27,10 +27,10 @@ episodes (``XLA_FLAGS``, unless set already).
 Writes ``experiments/results/leave_one_out.{md,json}``: per left-out city its demand imbalance, the
 gain vs ED of the nine-city policy and of the target-trained one (mean ± std over seeds) and their
 ratio; ``--left-out all`` (of the default ten) writes ``leave_one_out_all.{md,json}`` and other folds
-``leave_one_out_<a>__<b>....{md,json}`` (:func:`results_name`); with ``--returns batch`` (both policies'
-returns standardised over each update's batch, not within each episode: ``train.py --returns``) the name
-ends in ``_returns_batch``.  Training runs go to ``runs/leave_one_out/`` (give another ``--runs`` for
-``--returns batch``).
+``leave_one_out_<a>__<b>....{md,json}`` (:func:`results_name`); with another ``--returns`` than the
+reference's (both policies' returns standardised over each update's batch, or with ED's rewards on the same
+demand subtracted first: ``train.py --returns``) the name ends in ``_returns_<choice>``.  Training runs go
+to ``runs/leave_one_out/`` (give another ``--runs`` for another ``--returns``).
 """
 
 from __future__ import annotations

@@ -1,7 +1,7 @@
 """Inter-city zero-shot transfer (paper Tables I-II, last row): a GCN policy trained on one city, run on another.
 
     python experiments/zero_shot.py [--seeds 3] [--episodes 16000] [--data-dir ../shared/data]
-                                    [--features paper scale_free] [--pairs A:B ...] [--returns batch]
+                                    [--features paper scale_free] [--pairs A:B ...] [--returns batch|ed]
                                     [--report-only]
 
 For each pair of cities (both directions; default: nyc_brooklyn <-> shenzhen_downtown_west, two
@@ -20,8 +20,9 @@ cities, within 3% of the target-trained policy (for other pairs the gap is repor
 table gives each city's demand profile (``amodjax.core.scenario.demand_profile``): how imbalanced its
 demand is and the range of its revenue feature, which a policy trained on another city never saw.
 Other ``--pairs`` write ``zero_shot_<a>-<b>[__<c>-<d>...].md`` and ``.json`` instead (:func:`results_name`);
-``--returns batch`` (every policy's returns standardised over each update's batch, ``train.py --returns``)
-appends ``_returns_batch`` to the name (give it another ``--runs`` too).
+another ``--returns`` than the reference's (``train.py --returns``: every policy's returns standardised
+over each update's batch, or with ED's rewards on the same demand subtracted first) appends
+``_returns_<choice>`` to the name (give it another ``--runs`` too).
 Training runs go to ``runs/zero_shot/<features>/<city>``, shared by every pair a city is in (a run of
 other pairs retrains it, deterministically: the same checkpoints on the same machine and devices);
 the evaluations to ``runs/zero_shot/<features>/on_<target>__<a>-<b>.json``.  ``--report-only``
