@@ -50,6 +50,7 @@ from jax.tree_util import Partial
 from amodjax import distributed
 from amodjax.agents.distributions import MaskedDirichlet
 from amodjax.agents.networks import KINDS, NetworkKind, init_params, make_actor_critic
+from amodjax.core.augment import reweight_demand
 from amodjax.core.env import AMoDEnv, EnvConfig
 from amodjax.core.episode import ACTION_MODES, ActionMode, Transition, rollout
 from amodjax.core.scenario import Scenario, city, is_stacked
@@ -64,6 +65,7 @@ EPS = float(np.finfo(np.float32).eps)  # the reference's eps in the return stand
 # city, and puts the cities of a multi-city batch on one scale); "ed" as "batch" on the rewards minus
 # those of ED on the same demand draw (a baseline independent of the actions: demand is exogenous).
 RETURNS = ("episode", "batch", "ed")
+DEMAND_STREAM = 0xD3  # fold_in tag of an update's key for its demand reweighting (apart from its episodes' keys)
 
 FAITHFUL = dict(batch=1, actor_lr=1e-3, critic_lr=1e-3, episodes=16_000, max_grad_norm=None,
                 min_concentration=0.0, entropy_coef=0.0, ed_start=False)
@@ -89,6 +91,7 @@ class A2CConfig:
     entropy_coef: float = 0.0  # actor loss - entropy_coef * sum_t entropy (the reference: 0)
     final_lr_fraction: float = 1.0  # both learning rates decay linearly to this fraction over the run (1: constant)
     returns: str = "episode"  # standardise returns within each episode (the reference), over the "batch", or "ed"
+    demand_spread: float = 0.0  # > 0: each training episode's demand reweighted at random (amodjax.core.augment)
     grid_shape: tuple[int, int] | None = None
     ed_start: bool = True  # MLP/CNN actors start at ED's mean action (amodjax.agents.networks); the GCN ignores it
 
@@ -110,6 +113,8 @@ class A2CConfig:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         if self.returns not in RETURNS:
             raise ValueError(f"returns must be one of {RETURNS}, got {self.returns!r}")
+        if not 0 <= self.demand_spread < float("inf"):
+            raise ValueError(f"demand_spread must be finite and >= 0, got {self.demand_spread}")
         if not 0 <= self.final_lr_fraction <= 1:
             raise ValueError(f"final_lr_fraction must be in [0, 1], got {self.final_lr_fraction}")
         if self.max_grad_norm is not None and not self.max_grad_norm > 0:
@@ -406,6 +411,10 @@ class A2C:
         of the episodes (exactly, over ``C / gcd(C, batch)`` updates); the loss is the mean over
         the batch as for one city.  ``metrics["reward_by_city"]`` (C,) is each city's mean
         episode reward in the update (NaN for a city with no episode in it).
+
+        With ``demand_spread > 0`` every episode's city has its demand reweighted at random first
+        (:func:`amodjax.core.augment.reweight_demand`; ``scenario`` must come from
+        :func:`~amodjax.core.augment.with_headroom`, whose sampler covers the larger rates).
         """
         cfg = self.config
         key = jax.random.fold_in(ts.run_key, ts.update)
@@ -414,6 +423,11 @@ class A2C:
             n_cities = scenario.initial_idle.shape[0]
             cities = (ts.update * cfg.batch + jnp.arange(cfg.batch)) % n_cities
             scenario = city(scenario, cities)  # (B, ...): each episode's own city
+        if cfg.demand_spread > 0:  # each episode's own reweighting of its city's demand
+            if not is_stacked(scenario):
+                scenario = jax.tree.map(lambda x: jnp.broadcast_to(x, (cfg.batch, *x.shape)), scenario)
+            demand_keys = jax.random.split(jax.random.fold_in(key, DEMAND_STREAM), cfg.batch)
+            scenario = jax.vmap(reweight_demand, in_axes=(0, 0, None))(demand_keys, scenario, cfg.demand_spread)
         grads, stats = self.episode_gradients(ts.params, jax.random.split(key, cfg.batch), scenario)
         new_params, new_opt = {}, {}
         for part, opt in (("actor", self.actor_opt), ("critic", self.critic_opt)):

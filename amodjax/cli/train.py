@@ -55,6 +55,7 @@ from amodjax.agents.a2c import A2C, RETURNS, A2CConfig, grid_shape, make_train
 from amodjax.agents.networks import KINDS
 from amodjax.cli.options import add_scenario_args, env_config_from_args, scenario_from_args, seed_arg
 from amodjax.configs import differences
+from amodjax.core.augment import with_headroom
 from amodjax.core.env import AMoDEnv
 from amodjax.core.episode import ACTION_MODES, batch_rollout, episode_keys, episode_totals
 from amodjax.core.scenario import Scenario, ScenarioError, city, stack
@@ -95,6 +96,10 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="standardise the discounted returns (the critic's targets) within each episode, as the "
                         "reference (default), or over every step of the update's batch; 'ed': as 'batch', of the "
                         "rewards minus ED's on the same demand draw (an extra ED rollout per episode)")
+    t.add_argument("--demand-spread", type=float,
+                   help="reweight each training episode's demand by random origin and destination factors, "
+                        "log-normal with this sd (amodjax.core.augment; validation and evaluation see the "
+                        "city itself). Default 0: the city as it is")
     t.add_argument("--ed-start", action=argparse.BooleanOptionalAction,
                    help="MLP/CNN actors start at equal distribution's mean action (default; faithful: no; "
                         "ignored by gcn)")
@@ -144,7 +149,7 @@ def a2c_config(args: argparse.Namespace, scenario: Scenario) -> A2CConfig:
     explicit = dict(episodes=args.episodes, batch=args.batch, actor_lr=args.actor_lr, critic_lr=args.critic_lr,
                     min_concentration=args.min_concentration, max_grad_norm=args.max_grad_norm,
                     entropy_coef=args.entropy_coef, final_lr_fraction=args.final_lr_fraction,
-                    returns=args.returns, ed_start=args.ed_start)
+                    returns=args.returns, demand_spread=args.demand_spread, ed_start=args.ed_start)
     overrides = {**lr, **{k: v for k, v in explicit.items() if v is not None}}
     return replace(base, network=args.network, gamma=args.gamma, updates_per_call=args.updates_per_call,
                    grid_shape=grid_shape(scenario) if args.network == "cnn" else None, **overrides)
@@ -346,6 +351,8 @@ def prepare(args: argparse.Namespace) -> Run:
     """Check every option, the output directory and (``--resume``) the run to continue; raise ``ValueError``."""
     names, scenario = training_cities(args)
     config = a2c_config(args, scenario)
+    if config.demand_spread > 0:
+        scenario = with_headroom(scenario)  # the reweighted rates reach FACTOR_MAX times the largest
     seeds = training_seeds(args)
     val_every = validation_interval(args, config)
     sharding = training_sharding(args.devices, config.batch)

@@ -372,3 +372,49 @@ def test_learning_rates_decay_to_their_final_fraction_at_the_last_update(fractio
 def test_final_lr_fraction_outside_zero_one_is_refused():
     with pytest.raises(ValueError, match="final_lr_fraction must be in"):
         A2CConfig(final_lr_fraction=1.5)
+
+
+@pytest.mark.parametrize("returns", ["episode", "ed"])
+def test_demand_spread_trains_each_episode_on_its_own_reweighted_city(returns):
+    """With ``demand_spread`` an update's episode i runs on ``reweight_demand(key_i, city)``, ``key_i`` from the
+    update's own demand stream: its reward in the metrics is that episode's, and ED's baseline sees that demand."""
+    from amodjax.agents.a2c import DEMAND_STREAM
+    from amodjax.core.augment import reweight_demand, with_headroom
+
+    roomy = with_headroom(CITY)
+    config = dataclasses.replace(TINY, demand_spread=0.8, returns=returns)
+    agent, init, chunk = make_train(config, AMoDEnv())
+    state = init(jax.random.key(4), roomy)
+    _, metrics = chunk(state, roomy, 1)
+    key = jax.random.fold_in(state.run_key, 0)
+    demand_keys = jax.random.split(jax.random.fold_in(key, DEMAND_STREAM), 2)
+    rewards = [float(agent.collect(state.params["actor"], k, reweight_demand(d, roomy, 0.8))[2].sum())
+               for k, d in zip(jax.random.split(key, 2), demand_keys, strict=True)]
+    assert float(metrics["reward"][0]) == pytest.approx(np.mean(rewards), rel=1e-5)
+    _, plain = make_train(dataclasses.replace(config, demand_spread=0.0), AMoDEnv())[2](state, roomy, 1)
+    assert float(plain["reward"][0]) != pytest.approx(float(metrics["reward"][0]), rel=1e-5)
+
+
+def test_demand_spread_on_stacked_cities_runs_and_a_negative_one_is_refused():
+    from amodjax.core.augment import with_headroom
+    from amodjax.core.scenario import stack
+
+    both = with_headroom(stack([CITY, grid_city(2, 3, steps=4, vehicles_per_region=4, seed=1)]))
+    _, init, chunk = make_train(dataclasses.replace(TINY, demand_spread=0.5), AMoDEnv())
+    _, metrics = chunk(init(jax.random.key(0), both), both)
+    assert np.isfinite(np.asarray(metrics["reward_by_city"])).all()
+    for bad in (-0.1, float("inf"), float("nan")):
+        with pytest.raises(ValueError, match="demand_spread must be finite and >= 0"):
+            A2CConfig(demand_spread=bad)
+
+
+def test_train_cli_records_the_demand_spread_and_validates_on_the_city_itself(tmp_path):
+    out = _train(tmp_path, "spread", "--demand-spread", "0.5")
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["config"]["a2c"]["demand_spread"] == 0.5
+    plain = _train(tmp_path, "plain")
+    # validation and the final evaluation run on the city as it is: ED's reward is the same in both runs
+    plain_summary = json.loads((plain / "summary.json").read_text())
+    assert plain_summary["validation"]["ed"] == summary["validation"]["ed"]
+    assert plain_summary["final_eval"]["ed"] == summary["final_eval"]["ed"]
+    assert _log(plain) != _log(out)

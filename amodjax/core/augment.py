@@ -1,0 +1,59 @@
+"""Demand randomisation for training: a city's demand reweighted at random, episode by episode.
+
+A policy trained on one city only sees that city's pattern of demand.  Where its fleet stays
+balanced by itself (every region receives about as many trips as it sends), the policy learns to
+leave vehicles where they are, which strands them in a city with hubs (``benchmarks/RESULTS.md``
+§7).  Reweighting each episode's rates by random *origin* and *destination* factors,
+
+    rate_tij * f_ij,   f_ij = min(a_i b_j / Z, FACTOR_MAX),   a_i = exp(s z_i),  b_j = exp(s w_j),
+
+with ``z, w`` standard normal clipped to +-2 and ``Z`` the demand-weighted mean of ``a_i b_j``
+(so the episode's expected number of requests is the city's, up to the clip), makes regions
+that send more than they receive and the reverse, on the city's own graph, fleet, prices and
+travel times.  ``s`` (the spread) = 0 is the city itself.
+
+Shapes: one city's arrays as in :class:`amodjax.core.scenario.Scenario` (``vmap`` for several).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from amodjax.core.demand import poisson_plan
+from amodjax.core.scenario import Scenario
+
+FACTOR_MAX = 4.0  # a cell's rate grows at most 4x: the Poisson sampler is widened once for that (with_headroom)
+CLIP_SD = 2.0  # the log-factors are clipped at 2 standard deviations: no region's demand vanishes or explodes
+
+
+def demand_factors(key: jax.Array, num_regions: int, spread: float) -> jax.Array:
+    """(N, N) unnormalised factors ``a_i b_j`` (origin i, destination j), log-normal with sd ``spread``."""
+    k_origin, k_destination = jax.random.split(key)
+    z = jnp.clip(jax.random.normal(k_origin, (num_regions,)), -CLIP_SD, CLIP_SD)
+    w = jnp.clip(jax.random.normal(k_destination, (num_regions,)), -CLIP_SD, CLIP_SD)
+    return jnp.exp(spread * z)[:, None] * jnp.exp(spread * w)[None, :]
+
+
+def reweight_demand(key: jax.Array, scenario: Scenario, spread: float) -> Scenario:
+    """The city with its rates times ``f_ij`` (module docstring) and ``expected_revenue`` to match.
+
+    Prices, times, the graph and the fleet are unchanged (so are the price rankings: they rank
+    destinations by price, not by rate).  Train on it only with a sampler widened by
+    :func:`with_headroom`: the rates may grow to ``FACTOR_MAX`` times the city's largest.
+    """
+    rate = scenario.demand_rate
+    factors = demand_factors(key, scenario.num_regions, spread)
+    window = rate[: scenario.steps].sum(0)  # (N, N) expected requests of the episode
+    mean = (window * factors).sum() / jnp.maximum(window.sum(), 1e-30)
+    factors = jnp.minimum(factors / mean, FACTOR_MAX)
+    rate = rate * factors
+    return scenario.replace(demand_rate=rate, expected_revenue=(rate * scenario.price).sum(-1))
+
+
+def with_headroom(scenario: Scenario) -> Scenario:
+    """The scenario (one city or stacked) with a Poisson sampler exact up to ``FACTOR_MAX`` times its
+    largest rate (host side, once before training: the sampler's plan is static)."""
+    largest = float(np.asarray(scenario.demand_rate).max())
+    return scenario.replace(poisson=scenario.poisson.merge(poisson_plan(largest * FACTOR_MAX)))
