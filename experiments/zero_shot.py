@@ -2,7 +2,7 @@
 
     python experiments/zero_shot.py [--seeds 3] [--episodes 16000] [--data-dir ../shared/data]
                                     [--features paper scale_free] [--pairs A:B ...] [--returns batch|ed]
-                                    [--report-only]
+                                    [--demand-spread S] [--report-only | --reuse]
 
 For each pair of cities (both directions; default: nyc_brooklyn <-> shenzhen_downtown_west, two
 real cities, and the NYC 4x4 stand-in <-> grid4x4, a reconstruction and a synthetic city), A2C-GNN is trained
@@ -22,11 +22,15 @@ demand is and the range of its revenue feature, which a policy trained on anothe
 Other ``--pairs`` write ``zero_shot_<a>-<b>[__<c>-<d>...].md`` and ``.json`` instead (:func:`results_name`);
 another ``--returns`` than the reference's (``train.py --returns``: every policy's returns standardised
 over each update's batch, or with ED's rewards on the same demand subtracted first) appends
-``_returns_<choice>`` to the name (give it another ``--runs`` too).
+``_returns_<choice>`` to the name (give it another ``--runs`` too).  ``--demand-spread S`` trains the
+transferred policies on their city's demand reweighted at random, episode by episode (``train.py
+--demand-spread``, :mod:`amodjax.core.augment`), in ``<city>__demand_spread_<S>``, beside the target-trained
+ones, which train on the city as it is, and appends ``_demand_spread_<S>`` to the name.
 Training runs go to ``runs/zero_shot/<features>/<city>``, shared by every pair a city is in (a run of
 other pairs retrains it, deterministically: the same checkpoints on the same machine and devices);
 the evaluations to ``runs/zero_shot/<features>/on_<target>__<a>-<b>.json``.  ``--report-only``
-re-evaluates what is there.
+re-evaluates what is there; ``--reuse`` trains only the runs that are not there yet (or are of another
+budget or options).
 """
 
 from __future__ import annotations
@@ -53,36 +57,57 @@ REAL_CITIES = ("chicago", "nyc_brooklyn", "nyc_man_north", "nyc_man_south", "rom
                "shenzhen_baoan", "shenzhen_downtown_east", "shenzhen_downtown_west", "washington_dc")
 FEATURES = ["paper", "scale_free"]  # both node-feature choices, by default
 DEFAULTS = {"seeds": 3, "episodes": 16_000, "features": FEATURES, "pairs": PAIRS,  # as typed when left out
-            "returns": "episode"}
+            "returns": "episode", "demand_spread": 0.0}
 EVAL_SEED, EVAL_EPISODES = 1_000_000, 50  # train.py's held-out evaluation demand seeds
 RETURNS_TEXT = {"episode": "within each episode", "batch": "over each update's batch",
                 "ed": "over each update's batch, of the rewards minus ED's on the same demand"}
 WITHIN_PCT = 3.0  # issue 9: zero-shot within 3% of the policy trained on the target
 
 
-def check_budget(out: Path, episodes: int, returns: str = "episode") -> Path:
-    """``out``, a run of ``episodes`` per seed (its ``summary.json``) whose returns were standardised as
-    ``returns`` says (``train.py --returns``, in its seeds' configuration; runs from before the option: per
-    episode); SystemExit naming the difference if not, so that ``--report-only`` never reports runs of another
-    budget or objective under this one's."""
+def budget_difference(out: Path, episodes: int, returns: str = "episode", demand_spread: float = 0.0) -> str | None:
+    """What differs between the run in ``out`` and one of ``episodes`` per seed whose returns were standardised
+    as ``returns`` says and whose demand was reweighted with ``demand_spread`` (``train.py --returns`` and
+    ``--demand-spread``, in its seeds' configuration; runs from before an option have its default); None if
+    nothing does."""
+    if not (out / "summary.json").exists():
+        return f"{out} holds no finished run"
     trained = json.loads((out / "summary.json").read_text())["episodes"]
     if trained != episodes:
-        raise SystemExit(f"{out} was trained for {trained} episodes, not the {episodes} this report would say: "
-                         "re-train it (run without --report-only) or pass its budget")
+        return f"{out} was trained for {trained} episodes, not the {episodes} this report would say"
     for seed in sorted(out.glob("seed_*/summary.json")):
-        used = json.loads(seed.read_text())["config"]["a2c"].get("returns", "episode")
-        if used != returns:
-            raise SystemExit(f"{seed.parent} standardised its returns by {used!r}, not {returns!r}: re-train it "
-                             "(run without --report-only) or pass its --returns")
+        a2c = json.loads(seed.read_text())["config"]["a2c"]
+        if (used := a2c.get("returns", "episode")) != returns:
+            return f"{seed.parent} standardised its returns by {used!r}, not {returns!r}"
+        if (used := a2c.get("demand_spread", 0.0)) != demand_spread:
+            return f"{seed.parent} was trained with a demand spread of {used:g}, not {demand_spread:g}"
+    return None
+
+
+def check_budget(out: Path, episodes: int, returns: str = "episode", demand_spread: float = 0.0) -> Path:
+    """``out`` if its run is of this budget and these options (:func:`budget_difference`); SystemExit naming the
+    difference if not, so that ``--report-only`` never reports runs of another budget or objective under this
+    one's."""
+    if difference := budget_difference(out, episodes, returns, demand_spread):
+        raise SystemExit(f"{difference}: re-train it (run without --report-only) or pass its options")
     return out
 
 
-def train_city(city: str, features: str, args, runs: Path) -> Path:
-    out = runs / features / city
+def spread_tag(demand_spread: float) -> str:
+    """``__demand_spread_<s>`` for a run (or ``_demand_spread_<s>`` in a results name) trained on reweighted demand."""
+    return f"_demand_spread_{demand_spread:g}" if demand_spread else ""
+
+
+def train_city(city: str, features: str, args, runs: Path, demand_spread: float = 0.0) -> Path:
+    """``city``'s run (``--demand-spread``: on its reweighted demand): trained now, or, with ``--report-only``
+    or ``--reuse`` and a finished run of the same budget and options in ``runs``, that one."""
+    out = runs / features / (city + ("_" + spread_tag(demand_spread) if demand_spread else ""))
     if args.report_only:
-        return check_budget(out, args.episodes, args.returns)
+        return check_budget(out, args.episodes, args.returns, demand_spread)
+    if args.reuse and budget_difference(out, args.episodes, args.returns, demand_spread) is None:
+        return out
     rc = train.main(["--scenario", city, "--data-dir", str(args.data_dir), "--features", features,
-                     "--returns", args.returns, "--episodes", str(args.episodes), "--seeds", str(args.seeds),
+                     "--returns", args.returns, "--demand-spread", str(demand_spread),
+                     "--episodes", str(args.episodes), "--seeds", str(args.seeds),
                      "--out", str(out), "--overwrite", "--no-progress"])
     if rc != 0:
         raise SystemExit(f"training {city} ({features}) failed with exit code {rc}")
@@ -148,16 +173,32 @@ def command_options(args, defaults: dict) -> str:
     return options
 
 
-def results_name(pairs, returns: str = "episode") -> str:
+def results_name(pairs, returns: str = "episode", demand_spread: float = 0.0) -> str:
     """``zero_shot`` for the default pairs, else ``zero_shot_<a>-<b>[__<c>-<d>...]`` (pairs in the given order);
-    ``_returns_<returns>`` appended when the returns are not standardised per episode, as the reference's."""
+    ``_returns_<returns>`` appended when the returns are not standardised per episode, as the reference's, and
+    ``_demand_spread_<s>`` when the transferred policies trained on reweighted demand."""
     name = "zero_shot" if list(pairs) == PAIRS else "zero_shot_" + "__".join(f"{a}-{b}" for a, b in pairs)
-    return name if returns == DEFAULTS["returns"] else f"{name}_returns_{returns}"
+    name = name if returns == DEFAULTS["returns"] else f"{name}_returns_{returns}"
+    return name + spread_tag(demand_spread)
 
 
-def runtime_line(runtime_s: float, train_s: float, command: str, report_only: bool) -> str:
-    """What the run of ``command`` took: in all, and, for ``--report-only``, the training its table rests on."""
+def spread_text(demand_spread: float) -> str:
+    """How the transferred policies were trained, for a table's caption."""
+    if not demand_spread:
+        return ""
+    return (f"the transferred policies trained on their city's demand reweighted at random, episode by episode "
+            f"(`train.py --demand-spread {demand_spread:g}`: random origin and destination factors, log-normal with "
+            f"sd {demand_spread:g}), the target-trained ones on the city as it is; ")
+
+
+def runtime_line(runtime_s: float, train_s: float, command: str, report_only: bool, reused: bool = False) -> str:
+    """What the run of ``command`` took: in all, and, for ``--report-only`` (or ``--reuse``), the training its
+    table rests on."""
     took = f"Runtime {runtime_s / 60:.1f} min"
+    if reused and not report_only:
+        return (f"{took} on the 2-core CPU machine (`{command} --reuse`, reusing the finished runs of earlier "
+                f"invocations); the training of every run in the table took {train_s / 60:.1f} min (their "
+                "`summary.json` wall_s).")
     if report_only:
         return (f"{took}: evaluation of the runs already trained (`{command} --report-only`), whose training took "
                 f"{train_s / 60:.1f} min (their `summary.json` wall_s).")
@@ -201,9 +242,18 @@ def main() -> None:
     p.add_argument("--returns", default=DEFAULTS["returns"], choices=RETURNS,
                    help="how every policy standardises its returns (train.py --returns; default: within each "
                         "episode, as the reference)")
+    p.add_argument("--demand-spread", type=float, default=DEFAULTS["demand_spread"],
+                   help="train the transferred policies on their city's demand reweighted at random (train.py "
+                        "--demand-spread); the target-trained ones stay trained on the city as it is (default 0: "
+                        "every policy on its city as it is)")
     p.add_argument("--runs", type=Path, default=ROOT / "runs" / "zero_shot")
     p.add_argument("--report-only", action="store_true", help="evaluate the runs already in --runs")
+    p.add_argument("--reuse", action="store_true",
+                   help="reuse the finished runs in --runs of this budget and these options instead of retraining "
+                        "them (training is deterministic on one machine and number of devices)")
     args = p.parse_args()
+    if not 0 <= args.demand_spread < float("inf"):
+        p.error(f"--demand-spread must be finite and >= 0, got {args.demand_spread}")
     pairs = [tuple(pair) for pair in args.pairs]
     if repeated := repeated_pairs(pairs):
         p.error(f"--pairs {' '.join(repeated)}: a pair already given (each pair runs both ways)")
@@ -214,16 +264,19 @@ def main() -> None:
         p.error(f"--pairs: {e}")
     reuse_compilations(args.runs)
     t0 = time.perf_counter()
-    rows, records, trained_runs = [], [], {}  # (features, city) -> run directory: a city in two pairs trains once
+    rows, records, trained_runs = [], [], {}  # (features, city, spread) -> run directory: trained once
     for features in args.features:
         for a, b in pairs:
             for city in (a, b):
-                if (features, city) not in trained_runs:
-                    trained_runs[features, city] = train_city(city, features, args, args.runs)
-            runs = {city: trained_runs[features, city] for city in (a, b)}
+                for demand_spread in dict.fromkeys((0.0, args.demand_spread)):  # target-trained, transferred
+                    if (features, city, demand_spread) not in trained_runs:
+                        trained_runs[features, city, demand_spread] = train_city(city, features, args, args.runs,
+                                                                                 demand_spread)
             for source, target in ((a, b), (b, a)):
+                runs = {source: trained_runs[features, source, args.demand_spread],
+                        target: trained_runs[features, target, 0.0]}
                 r = evaluate_on(target, runs, args.seeds, args.data_dir,
-                                args.runs / features / f"on_{target}__{a}-{b}.json")
+                                args.runs / features / f"on_{target}__{a}-{b}{spread_tag(args.demand_spread)}.json")
                 transferred, trained = gain(r[source], r["ed"]), gain(r[target], r["ed"])
                 vs_target = float(100 * (np.mean(r[source]) - np.mean(r[target])) / abs(np.mean(r[target])))
                 # issue 9: above ED on every pair; within 3% of the target-trained policy between two real cities
@@ -244,7 +297,7 @@ def main() -> None:
     command = "python experiments/zero_shot.py" + command_options(args, DEFAULTS)
     table = "\n".join([
         f"Zero-shot transfer of A2C-GNN ({args.seeds} training seeds x {args.episodes} episodes per city, returns "
-        f"standardised {RETURNS_TEXT[args.returns]}; "
+        f"standardised {RETURNS_TEXT[args.returns]}; {spread_text(args.demand_spread)}"
         f"{EVAL_EPISODES} held-out demand seeds, paired; reward gain vs ED, mean ± std over seeds).",
         "",
         "| features | trained on -> run on | transferred vs ED | trained on the target vs ED | "
@@ -253,12 +306,13 @@ def main() -> None:
         f"Targets (issue 9): the transferred policy above ED on every seed, on every pair; between two real "
         f"cities also within {WITHIN_PCT:.0f}% of the policy trained on the target. "
         f"Met on {sum(r['target_met'] for r in records)} of {len(records)} directions.", "",
-        *profile_lines(profiles), "", runtime_line(runtime, train_s, command, args.report_only), ""])
+        *profile_lines(profiles), "", runtime_line(runtime, train_s, command, args.report_only, args.reuse), ""])
     print("\n" + table)
     RESULTS.mkdir(parents=True, exist_ok=True)
-    name = results_name(pairs, args.returns)
+    name = results_name(pairs, args.returns, args.demand_spread)
     (RESULTS / f"{name}.md").write_text(table)
     (RESULTS / f"{name}.json").write_text(json.dumps({"seeds": args.seeds, "episodes": args.episodes,
+                                                      "returns": args.returns, "demand_spread": args.demand_spread,
                                                       "report_only": args.report_only, "runtime_s": runtime,
                                                       "train_s": train_s, "results": records,
                                                       "demand_profiles": profiles}, indent=2))

@@ -32,6 +32,13 @@ def test_zero_shot_refuses_a_pair_that_is_not_two_cities(pair):
     assert "write a pair of two different cities as A:B" in run.stderr
 
 
+def test_zero_shot_refuses_a_negative_demand_spread():
+    run = subprocess.run([sys.executable, str(EXPERIMENTS / "zero_shot.py"), "--demand-spread", "-1"],
+                         capture_output=True, text=True, timeout=300)
+    assert run.returncode == 2
+    assert "--demand-spread must be finite and >= 0, got -1.0" in run.stderr
+
+
 def test_leave_one_out_refuses_to_leave_out_a_city_it_does_not_train_on():
     run = subprocess.run([sys.executable, str(EXPERIMENTS / "leave_one_out.py"), "--left-out", "rome", "atlantis"],
                          capture_output=True, text=True, timeout=300)
@@ -112,6 +119,9 @@ def test_zero_shot_names_its_results_and_refuses_a_repeated_pair(monkeypatch):
     assert zero_shot.results_name([("nyc_brooklyn", "chicago")]) == "zero_shot_nyc_brooklyn-chicago"
     assert (zero_shot.results_name([("a_b", "c"), ("d", "e_f")]) == "zero_shot_a_b-c__d-e_f")
     assert zero_shot.results_name(zero_shot.PAIRS, "batch") == "zero_shot_returns_batch"
+    assert (zero_shot.results_name([("nyc_brooklyn", "chicago")], "ed", 1.5)
+            == "zero_shot_nyc_brooklyn-chicago_returns_ed_demand_spread_1.5")
+    assert zero_shot.results_name(zero_shot.PAIRS, "episode", 0.0) == "zero_shot"
     from amodjax.agents.a2c import RETURNS
 
     assert set(zero_shot.RETURNS_TEXT) == set(RETURNS)  # every --returns choice has its words in the tables
@@ -122,6 +132,8 @@ def test_zero_shot_names_its_results_and_refuses_a_repeated_pair(monkeypatch):
             "(`python experiments/zero_shot.py --report-only`)") in line
     assert "whose training took 25.0 min" in line
     assert "(25.0 min training)" in zero_shot.runtime_line(1620.0, 1500.0, "cmd", report_only=False)
+    reused = zero_shot.runtime_line(120.0, 1500.0, "cmd", report_only=False, reused=True)
+    assert "Runtime 2.0 min" in reused and "`cmd --reuse`" in reused and "took 25.0 min" in reused
     # the command as typed: a pair as A:B, and only the options that differ from the defaults
     args = SimpleNamespace(**zero_shot.DEFAULTS)
     assert zero_shot.command_options(args, zero_shot.DEFAULTS) == ""
@@ -142,6 +154,12 @@ def test_a_report_only_run_refuses_runs_of_another_budget_or_returns(monkeypatch
         zero_shot.check_budget(tmp_path, 100, "batch")
     (tmp_path / "seed_0" / "summary.json").write_text('{"config": {"a2c": {"returns": "batch"}}}')
     assert zero_shot.check_budget(tmp_path, 100, "batch") == tmp_path
+    with pytest.raises(SystemExit, match="trained with a demand spread of 0, not 1"):
+        zero_shot.check_budget(tmp_path, 100, "batch", 1.0)
+    (tmp_path / "seed_0" / "summary.json").write_text('{"config": {"a2c": {"returns": "ed", "demand_spread": 1.0}}}')
+    assert zero_shot.check_budget(tmp_path, 100, "ed", 1.0) == tmp_path
+    assert zero_shot.budget_difference(tmp_path, 100, "ed", 1.0) is None
+    assert "holds no finished run" in zero_shot.budget_difference(tmp_path / "absent", 100)
 
 
 def test_zero_shot_refuses_an_unknown_city_before_training():
