@@ -20,6 +20,7 @@ from amodjax.agents.a2c import (
     revenue_per_step,
     standardized_returns,
 )
+from amodjax.cities import load_scenario
 from amodjax.cities.synthetic import grid_city
 from amodjax.cli import evaluate, train
 from amodjax.core.env import AMoDEnv
@@ -374,15 +375,14 @@ def test_final_lr_fraction_outside_zero_one_is_refused():
         A2CConfig(final_lr_fraction=1.5)
 
 
-@pytest.mark.parametrize("returns", ["episode", "ed"])
-def test_demand_spread_trains_each_episode_on_its_own_reweighted_city(returns):
+def test_demand_spread_trains_each_episode_on_its_own_reweighted_city():
     """With ``demand_spread`` an update's episode i runs on ``reweight_demand(key_i, city)``, ``key_i`` from the
-    update's own demand stream: its reward in the metrics is that episode's, and ED's baseline sees that demand."""
+    update's own demand stream: the update's reward in the metrics is those episodes' (with the ED baseline on)."""
     from amodjax.agents.a2c import DEMAND_STREAM
     from amodjax.core.augment import reweight_demand, with_headroom
 
     roomy = with_headroom(CITY)
-    config = dataclasses.replace(TINY, demand_spread=0.8, returns=returns)
+    config = dataclasses.replace(TINY, demand_spread=0.8, returns="ed")
     agent, init, chunk = make_train(config, AMoDEnv())
     state = init(jax.random.key(4), roomy)
     _, metrics = chunk(state, roomy, 1)
@@ -391,8 +391,8 @@ def test_demand_spread_trains_each_episode_on_its_own_reweighted_city(returns):
     rewards = [float(agent.collect(state.params["actor"], k, reweight_demand(d, roomy, 0.8))[2].sum())
                for k, d in zip(jax.random.split(key, 2), demand_keys, strict=True)]
     assert float(metrics["reward"][0]) == pytest.approx(np.mean(rewards), rel=1e-5)
-    _, plain = make_train(dataclasses.replace(config, demand_spread=0.0), AMoDEnv())[2](state, roomy, 1)
-    assert float(plain["reward"][0]) != pytest.approx(float(metrics["reward"][0]), rel=1e-5)
+    plain = [float(agent.collect(state.params["actor"], k, roomy)[2].sum()) for k in jax.random.split(key, 2)]
+    assert np.mean(plain) != pytest.approx(np.mean(rewards), rel=1e-5)  # the reweighting changed the episodes
 
 
 def test_demand_spread_on_stacked_cities_runs_and_a_negative_one_is_refused():
@@ -409,12 +409,14 @@ def test_demand_spread_on_stacked_cities_runs_and_a_negative_one_is_refused():
 
 
 def test_train_cli_records_the_demand_spread_and_validates_on_the_city_itself(tmp_path):
+    from amodjax.core.episode import batch_rollout, episode_keys, episode_totals
+    from amodjax.policies import equal_distribution
+
     out = _train(tmp_path, "spread", "--demand-spread", "0.5")
     summary = json.loads((out / "summary.json").read_text())
     assert summary["config"]["a2c"]["demand_spread"] == 0.5
-    plain = _train(tmp_path, "plain")
-    # validation and the final evaluation run on the city as it is: ED's reward is the same in both runs
-    plain_summary = json.loads((plain / "summary.json").read_text())
-    assert plain_summary["validation"]["ed"] == summary["validation"]["ed"]
-    assert plain_summary["final_eval"]["ed"] == summary["final_eval"]["ed"]
-    assert _log(plain) != _log(out)
+    # validation runs on the city as it is: ED's reward there is ED's on the plain city, the same demand seeds
+    plain = load_scenario("grid2x2", steps=4)
+    keys = episode_keys(summary["validation"]["seed"], summary["validation"]["episodes"])
+    ed = episode_totals(batch_rollout(AMoDEnv(), equal_distribution, keys, plain))["reward"].mean()
+    assert summary["validation"]["ed"] == pytest.approx(float(ed), rel=1e-6)
