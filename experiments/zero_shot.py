@@ -93,14 +93,15 @@ def check_budget(out: Path, episodes: int, returns: str = "episode", demand_spre
 
 
 def spread_tag(demand_spread: float) -> str:
-    """``__demand_spread_<s>`` for a run (or ``_demand_spread_<s>`` in a results name) trained on reweighted demand."""
+    """``_demand_spread_<s>`` for runs and results of policies trained on reweighted demand ("" for none)."""
     return f"_demand_spread_{demand_spread:g}" if demand_spread else ""
 
 
 def train_city(city: str, features: str, args, runs: Path, demand_spread: float = 0.0) -> Path:
     """``city``'s run (``--demand-spread``: on its reweighted demand): trained now, or, with ``--report-only``
     or ``--reuse`` and a finished run of the same budget and options in ``runs``, that one."""
-    out = runs / features / (city + ("_" + spread_tag(demand_spread) if demand_spread else ""))
+    tag = spread_tag(demand_spread)
+    out = runs / features / (f"{city}_{tag}" if tag else city)  # <city>__demand_spread_<s>
     if args.report_only:
         return check_budget(out, args.episodes, args.returns, demand_spread)
     if args.reuse and budget_difference(out, args.episodes, args.returns, demand_spread) is None:

@@ -413,8 +413,8 @@ class A2C:
         episode reward in the update (NaN for a city with no episode in it).
 
         With ``demand_spread > 0`` every episode's city has its demand reweighted at random first
-        (:func:`amodjax.core.augment.reweight_demand`; ``scenario`` must come from
-        :func:`~amodjax.core.augment.with_headroom`, whose sampler covers the larger rates).
+        (:func:`amodjax.core.augment.reweight_demand`; give ``scenario`` the sampler of
+        :func:`~amodjax.core.augment.with_headroom`, else the larger rates are capped).
         """
         cfg = self.config
         key = jax.random.fold_in(ts.run_key, ts.update)

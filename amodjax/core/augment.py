@@ -8,7 +8,7 @@ leave vehicles where they are, which strands them in a city with hubs (``benchma
     rate_tij * f_ij,   f_ij = min(a_i b_j / Z, FACTOR_MAX),   a_i = exp(s z_i),  b_j = exp(s w_j),
 
 with ``z, w`` standard normal clipped to +-2 and ``Z`` the demand-weighted mean of ``a_i b_j``
-(so the episode's expected number of requests is the city's, up to the clip), makes regions
+(so the episode's expected number of requests is the city's, up to the clips), makes regions
 that send more than they receive and the reverse, on the city's own graph, fleet, prices and
 travel times.  ``s`` (the spread) = 0 is the city itself.
 
@@ -21,10 +21,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from amodjax.core.demand import poisson_plan
+from amodjax.core.demand import exact_rate_limit, poisson_plan
 from amodjax.core.scenario import Scenario
 
-FACTOR_MAX = 4.0  # a cell's rate grows at most 4x: the Poisson sampler is widened once for that (with_headroom)
+FACTOR_MAX = 4.0  # a cell's rate grows at most 4x (with_headroom widens the Poisson sampler once for that)
 CLIP_SD = 2.0  # the log-factors are clipped at 2 standard deviations: no region's demand vanishes or explodes
 
 
@@ -40,15 +40,16 @@ def reweight_demand(key: jax.Array, scenario: Scenario, spread: float) -> Scenar
     """The city with its rates times ``f_ij`` (module docstring) and ``expected_revenue`` to match.
 
     Prices, times, the graph and the fleet are unchanged (so are the price rankings: they rank
-    destinations by price, not by rate).  Train on it only with a sampler widened by
-    :func:`with_headroom`: the rates may grow to ``FACTOR_MAX`` times the city's largest.
+    destinations by price, not by rate).  No rate exceeds what the scenario's Poisson sampler draws
+    exactly (:func:`~amodjax.core.demand.exact_rate_limit`), so a city without :func:`with_headroom`
+    has its largest reweighted rates capped instead of sampled wrong; with it, nothing is capped.
     """
     rate = scenario.demand_rate
     factors = demand_factors(key, scenario.num_regions, spread)
     window = rate[: scenario.steps].sum(0)  # (N, N) expected requests of the episode
     mean = (window * factors).sum() / jnp.maximum(window.sum(), 1e-30)
     factors = jnp.minimum(factors / mean, FACTOR_MAX)
-    rate = rate * factors
+    rate = jnp.minimum(rate * factors, exact_rate_limit(scenario.poisson))
     return scenario.replace(demand_rate=rate, expected_revenue=(rate * scenario.price).sum(-1))
 
 

@@ -23,6 +23,7 @@ requests unchanged (and it is faster than ``jax.random.uniform`` here).
 
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
 import jax
@@ -58,6 +59,22 @@ def poisson_terms(max_rate: float) -> int:
 def poisson_plan(max_rate: float) -> PoissonPlan:
     """The sampler that is exact for rates in ``[0, max_rate]``."""
     return PoissonPlan(poisson_terms(min(max_rate, SERIES_MAX_RATE)), bool(max_rate > SERIES_MAX_RATE))
+
+
+@functools.cache
+def exact_rate_limit(plan: PoissonPlan) -> float:
+    """The largest rate that ``plan`` samples exactly (static): ``MAX_RATE`` with the rejection sampler,
+    else the largest rate whose series needs at most ``plan.terms`` terms (a larger one would be cut
+    off at ``terms`` requests)."""
+    if plan.large:
+        return MAX_RATE
+    if poisson_terms(SERIES_MAX_RATE) <= plan.terms:
+        return SERIES_MAX_RATE
+    fits, too_large = 0.0, SERIES_MAX_RATE  # bisection: poisson_terms is non-decreasing in the rate
+    for _ in range(50):
+        mid = (fits + too_large) / 2
+        fits, too_large = (mid, too_large) if poisson_terms(mid) <= plan.terms else (fits, mid)
+    return fits
 
 
 def _cell_counters(shape: tuple[int, int]) -> jax.Array:

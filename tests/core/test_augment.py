@@ -8,7 +8,7 @@ import pytest
 
 from amodjax.cities.synthetic import grid_city
 from amodjax.core.augment import FACTOR_MAX, reweight_demand, with_headroom
-from amodjax.core.demand import poisson_terms
+from amodjax.core.demand import MAX_RATE, PoissonPlan, exact_rate_limit, poisson_terms
 from amodjax.core.scenario import demand_profile, pad, stack
 
 CITY = grid_city(3, 3, steps=6, vehicles_per_region=5, seed=0)
@@ -25,7 +25,8 @@ def test_spread_zero_is_the_city_itself():
 
 
 def test_reweighting_keeps_the_expected_requests_the_zeros_and_everything_but_the_rates():
-    new = reweight_demand(jax.random.key(1), CITY, 0.3)  # small enough that no factor reaches the clip
+    # small enough that no factor reaches the clip; the sampler widened so that no rate is capped
+    new = reweight_demand(jax.random.key(1), with_headroom(CITY), 0.3)
     rate, old = np.asarray(new.demand_rate), np.asarray(CITY.demand_rate)
     factors = np.where(old > 0, rate / np.where(old > 0, old, 1), 0)[0]
     assert factors.max() < FACTOR_MAX
@@ -69,3 +70,12 @@ def test_headroom_makes_the_sampler_exact_for_the_largest_reweighted_rate():
     assert roomy.poisson.terms >= poisson_terms(FACTOR_MAX * largest) > CITY.poisson.terms
     both = with_headroom(stack([CITY, grid_city(2, 2, steps=6, vehicles_per_region=5, seed=1)]))
     assert both.poisson.terms >= poisson_terms(FACTOR_MAX * largest)
+
+
+def test_without_headroom_the_largest_rates_are_capped_at_what_the_sampler_draws_exactly():
+    limit = exact_rate_limit(CITY.poisson)
+    assert poisson_terms(limit) <= CITY.poisson.terms < poisson_terms(limit * 1.001)  # the plan's own bound
+    capped = [np.asarray(reweight_demand(jax.random.key(k), CITY, 3.0).demand_rate).max() for k in range(20)]
+    assert max(capped) <= limit < FACTOR_MAX * float(np.asarray(CITY.demand_rate).max())
+    assert max(capped) == pytest.approx(limit)  # a wide spread reaches the cap
+    assert exact_rate_limit(PoissonPlan(CITY.poisson.terms, True)) == MAX_RATE  # the rejection sampler: any rate
