@@ -23,6 +23,10 @@ def data_dir() -> Path:
     return path
 
 
+# The tests' programs are tiny and compiled once or twice each, so LLVM's optimisation passes cost more
+# than they save (a quarter to a third of a training test's time; the suite takes 11 minutes instead of
+# 16).  Results do not depend on it: XLA's CPU backend compiles without fast-math at every level.
+FAST_COMPILE = "--xla_backend_optimization_level=0"
 CACHE_OPTIONS = {"jax_persistent_cache_min_compile_time_secs": 0.2, "jax_persistent_cache_min_entry_size_bytes": 0}
 
 
@@ -31,8 +35,10 @@ def pytest_configure(config):
     tiny programs (training runs of one configuration, rollouts of one city), and a hit skips
     XLA's compiler.  The main process makes a fresh directory (removed at the end, so timings never
     depend on an earlier run) and names it in the environment, which the xdist workers and every
-    process a test starts inherit; JAX reads these variables when it is imported."""
+    process a test starts inherit; JAX reads these variables when it is imported (``XLA_FLAGS`` when
+    its CPU backend starts)."""
     if "JAX_COMPILATION_CACHE_DIR" not in os.environ:  # the main process (workers inherit it)
+        os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {FAST_COMPILE}".strip()
         config._jax_cache = tempfile.mkdtemp(prefix="amodjax-jax-cache-")
         os.environ.update({"JAX_COMPILATION_CACHE_DIR": config._jax_cache,
                            **{name.upper(): str(value) for name, value in CACHE_OPTIONS.items()}})

@@ -30,7 +30,7 @@ ROOT = Path(__file__).resolve().parents[1]
 TRAIN = ["--scenario", "grid2x2", "--steps", "4", "--episodes", "8", "--batch", "4", "--updates-per-call", "2",
          "--seed", "5", "--eval-episodes", "2", "--val-episodes", "2", "--no-progress"]
 SWEEP = ["--scenario", "grid2x2", "grid2x3", "--steps", "4", "--episodes", "5", "--batch", "4"]
-TWO_DEVICES = {"XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
+TWO_DEVICES = {"XLA_FLAGS": f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count=2"}
 
 
 def _free_port() -> int:

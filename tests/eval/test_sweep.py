@@ -55,7 +55,7 @@ def test_a_new_policy_is_one_registered_function():
 
 
 def test_sharded_sweep_equals_single_device(tmp_path):
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    env = dict(os.environ, XLA_FLAGS=f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count=2")
     outs = []
     for devices in ("1", "2"):
         out = tmp_path / f"d{devices}.json"
