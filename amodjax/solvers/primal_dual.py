@@ -1,4 +1,4 @@
-"""``pd``: an exact primal-dual (Hungarian-style) min-cost flow for the transportation problem.
+"""``pd``: an exact primal-dual min-cost flow for the transportation problem, one maximum flow per cost level.
 
 The problem (``exact.rebalancing_lp``, in transportation form): ``x_ij >= 0`` vehicles of
 region ``i`` end in region ``j`` (``x_ii`` stay, free), row sums ``= idle``, column sums
@@ -9,25 +9,26 @@ potentials).  Then each *phase*:
 
 1. shortest residual distances from every row with spare vehicles, in reduced costs
    ``c_ij + p_i - q_j >= 0`` (dense Bellman-Ford; backward arcs, where ``x_ij > 0``, have
-   reduced cost 0), with a shortest-path tree, up to the nearest column with a deficit;
-2. the potentials rise by ``min(distance, D)`` (``D``: the nearest distance of a column with
-   a deficit; the primal-dual update: every residual arc keeps a reduced cost >= 0, the tree's
-   arcs and the direct arcs from rows on the level to the nearest columns become 0);
-3. flow moves on those zero-cost arcs only: first a greedy fill of the direct arcs from
-   spare rows (many rows per column), then along the tree: every row on the level offers its
-   tree path's bottleneck to a nearest column it reaches directly, each such column takes the
-   offers in row order and asks for the rest along its own tree path; requests are summed up
-   the tree (capped by backward-arc flows and the roots' spare vehicles) and grants are
-   passed down in index order, a maximum flow *within the tree*.  So one phase serves many
-   columns, and a column through many rows, not one path per Bellman-Ford as ``ssp`` does.
+   reduced cost 0), up to the nearest column with a deficit;
+2. the potentials rise by ``min(distance, D)`` (``D``: that nearest distance; the primal-dual
+   update: every residual arc keeps a reduced cost >= 0, and a path of zero reduced cost now
+   leads from a spare row to a deficit);
+3. a *maximum flow* from the spare rows to the deficits over the arcs of zero reduced cost
+   (forward arcs uncapacitated, backward arcs capacitated by ``x``), found by augmenting
+   along shortest paths in hops (Dinic-like): hop labels by a breadth-first search from the
+   deficits; then rounds, each routing flow through a forest on those labels (every row's
+   parent the first live column one hop down, every column's the first row one hop down
+   over a backward arc; requests summed towards the deficits, capped by the backward arcs,
+   grants passed back in index order: a maximum flow within the forest).  A round that moves
+   nothing calls for new labels; once no spare row reaches a deficit, the level is done.
 
-Each phase moves at least one vehicle and saturates a source, a deficit or a backward arc;
-with integer travel times the nearest distance takes few distinct values (measured phases:
-``benchmarks/RESULTS.md``).  The loop ends when every deficit is met (or on the ``iterations``
-budget of phases, default ``4 N``, after which :func:`~amodjax.solvers.common.repair`
-completes the flow and the certificate below fails).  Integral without rounding,
-deterministic, vmappable (``while_loop``; from ``SEQUENTIAL_FROM`` regions a vmapped batch is
-solved one instance at a time, see :func:`solve`).
+So a phase finishes its cost level: no zero-cost path is left, and the next phase's nearest
+distance is positive.  The number of phases is the number of distinct levels (few with
+integer travel times; measured: ``benchmarks/RESULTS.md``), not the number of augmentations.
+The loop ends when every deficit is met (or on the ``iterations`` budget of phases, default
+``4 N``, after which :func:`~amodjax.solvers.common.repair` completes the flow and the
+certificate below fails).  Integral without rounding, deterministic, vmappable
+(``while_loop``; a vmapped batch is solved one instance at a time, see :func:`solve`).
 
 The final potentials are LP duals: ``u = -p`` (rows), ``v = q`` (columns); with them
 :func:`amodjax.solvers.certificate.certify` proves the flow optimal per instance by
@@ -45,6 +46,8 @@ import jax.numpy as jnp
 from amodjax.solvers.common import INF, repair
 from amodjax.solvers.registry import RebalancingSolver, register
 
+NO_LABEL = 1 << 20  # hop label of a node that reaches no deficit
+
 
 class PrimalDualResult(NamedTuple):
     """flow (N, N) int32 off-diagonal; u, v (N,) LP duals; phases () int32; exhausted () bool
@@ -57,57 +60,54 @@ class PrimalDualResult(NamedTuple):
     exhausted: jax.Array
 
 
-def _first_tight(tight):
-    """(N,) per column of ``tight`` (N, N), the first row where it holds; -1 where none does."""
-    n = tight.shape[0]
-    first = jnp.where(tight, jnp.arange(n, dtype=jnp.int32)[:, None], n).min(0)
-    return jnp.where(first < n, first, -1)
+def _distances(rc, has_flow, spare, real, sink):
+    """Shortest residual distances (d_row, d_col) (N,) from the rows with spare vehicles.
 
-
-def _shortest_tree(rc, has_flow, spare, real, sink):
-    """Distances and a shortest-path tree in the residual graph (reduced costs ``rc`` >= 0).
-
-    Rows with spare vehicles are the roots (distance 0).  Forward arcs row i -> column j cost
-    ``rc_ij``; backward arcs column j -> row i (where ``has_flow``) cost 0.  Only distances up
-    to the nearest ``sink`` column (one with a deficit) are needed (a phase raises potentials by
-    at most that), so labels beyond the best one found so far are not relaxed: fewer rounds.
-
-    The rounds carry distances only (a fused add-and-min per arc, much cheaper on XLA CPU than
-    tracking the minimiser too) and the half-round ``step`` at which each label last improved.
-    The tree comes after: each node's predecessor is its first tight arc from a node labelled
-    at an earlier step; the predecessor that set a final label had its final label by then, so
-    one exists, and steps fall strictly along the tree: no cycle, even over zero-cost arcs.
+    Forward arcs row i -> column j cost ``rc_ij`` >= 0; backward arcs column j -> row i (where
+    ``has_flow``) cost 0.  Only distances up to the nearest ``sink`` column (one with a deficit)
+    are needed (a phase raises potentials by at most that), so labels beyond the best one found
+    so far are not relaxed: fewer rounds; a distance beyond it is only an upper bound, or INF.
     Both reductions run over the leading axis (the backward arcs transposed), XLA CPU's faster.
-
-    Returns (d_row, d_col, pred_row (column or -1 at a root / unreached), pred_col (row or -1));
-    a distance beyond the nearest sink's is only an upper bound (and may have no predecessor),
-    or INF.
     """
     n = spare.shape[0]
-    d_row = jnp.where((spare > 0) & real, 0.0, INF)
     back_t = jnp.where(has_flow.T, 0.0, INF)  # (col, row)
-    zeros = jnp.zeros(n, jnp.int32)
 
     def relax(carry):
-        d_row, d_col, step_row, step_col, k, _ = carry
+        d_row, d_col, _ = carry
         best = (d_row[:, None] + rc).min(0)
         bound = jnp.min(jnp.where(sink, jnp.minimum(best, d_col), INF))  # nearest sink so far
         better_c = (best < d_col) & (best <= bound)
         d_col = jnp.where(better_c, best, d_col)
-        step_col = jnp.where(better_c, 2 * k + 1, step_col)
         best = (back_t + d_col[:, None]).min(0)
         better_r = (best < d_row) & (best <= bound)
         d_row = jnp.where(better_r, best, d_row)
-        step_row = jnp.where(better_r, 2 * k + 2, step_row)
-        return d_row, d_col, step_row, step_col, k + 1, jnp.any(better_c) | jnp.any(better_r)
+        return d_row, d_col, jnp.any(better_c) | jnp.any(better_r)
 
-    init = (d_row, jnp.full(n, INF), zeros, zeros, jnp.int32(0), jnp.bool_(True))
-    d_row, d_col, step_row, step_col, _, _ = jax.lax.while_loop(lambda c: c[5], relax, init)
-    tight_c = (d_row[:, None] + rc == d_col[None, :]) & (step_row[:, None] < step_col[None, :])  # (row, col)
-    pred_col = jnp.where(d_col < INF, _first_tight(tight_c), -1)
-    tight_r = (back_t + d_col[:, None] == d_row[None, :]) & (step_col[:, None] < step_row[None, :])  # (col, row)
-    pred_row = jnp.where((d_row < INF) & (step_row > 0), _first_tight(tight_r), -1)
-    return d_row, d_col, pred_row, pred_col
+    init = (jnp.where((spare > 0) & real, 0.0, INF), jnp.full(n, INF), jnp.bool_(True))
+    d_row, d_col, _ = jax.lax.while_loop(lambda c: c[2], relax, init)
+    return d_row, d_col
+
+
+def _hop_labels(zero_t, has_flow, deficit, spare):
+    """Hops (h_row, h_col) (N,) int32 from each node to a column with a deficit, NO_LABEL if none.
+
+    Over the zero-cost graph: forward arcs row -> column where ``zero_t`` (col, row) holds,
+    backward arcs column -> row where ``has_flow`` (row, col).  A breadth-first search from the
+    deficits, stopped once every spare row has its label: the nodes it did not reach lie
+    farther away than all of them, so no shortest path from a spare row passes through them.
+    """
+    h_col = jnp.where(deficit > 0, 0, NO_LABEL)
+
+    def layer(carry):
+        h_row, h_col, _ = carry
+        new_row = jnp.minimum(h_row, jnp.where(zero_t, h_col[:, None], NO_LABEL).min(0) + 1)
+        new_col = jnp.minimum(h_col, jnp.where(has_flow, new_row[:, None], NO_LABEL).min(0) + 1)
+        grew = jnp.any(new_row != h_row) | jnp.any(new_col != h_col)
+        return new_row, new_col, grew & jnp.any((spare > 0) & (new_row >= NO_LABEL))
+
+    init = (jnp.full(spare.shape, NO_LABEL), h_col, jnp.bool_(True))
+    h_row, h_col, _ = jax.lax.while_loop(lambda c: c[2], layer, init)
+    return h_row, h_col
 
 
 def _sibling_prefix(parent, amount):
@@ -117,24 +117,9 @@ def _sibling_prefix(parent, amount):
     O(N^3) reduce-window, or a sort-based segmented scan.)
     """
     n = parent.shape[0]
-    earlier = jnp.arange(n)[None, :] < jnp.arange(n)[:, None]
+    earlier = jnp.arange(n)[:, None] < jnp.arange(n)[None, :]  # (sibling, node), summed over the leading axis
     sibling = earlier & (parent[:, None] == parent[None, :])
-    return jnp.where(sibling, amount[None, :], 0).sum(1)
-
-
-def _offer_to_first(arcs, offer, want):
-    """Each row offers its ``offer`` (N,) to its first column over ``arcs`` (N, N) that still
-    ``want``s (N,) some; each column takes its offers in row order up to its want.
-
-    Returns (col, take) (N,): each row's column (any index where it takes nothing) and what it
-    gives there.
-    """
-    n = offer.shape[0]
-    ok = arcs & (want > 0)[None, :] & (offer > 0)[:, None]
-    col = jnp.where(ok, jnp.arange(n, dtype=jnp.int32)[None, :], n).min(1)  # n: no such column
-    offer = jnp.where(col < n, offer, 0)
-    col = jnp.minimum(col, n - 1)
-    return col, jnp.clip(want[col] - _sibling_prefix(jnp.where(offer > 0, col, -1), offer), 0, offer)
+    return jnp.where(sibling, amount[:, None], 0).sum(0)
 
 
 def _children_sum(parent, amount):
@@ -142,107 +127,99 @@ def _children_sum(parent, amount):
     return jnp.zeros_like(amount).at[jnp.maximum(parent, 0)].add(jnp.where(parent >= 0, amount, 0))
 
 
-def _tree_grants(own_row, own_col, cap_row, row_parent, col_parent):
-    """Maximum flow within a shortest-path tree from its roots to the requesting nodes.
+def _forest_grants(supply, cap_col, row_parent, col_parent):
+    """Maximum flow within a forest from the rows' ``supply`` to its roots, deficit columns.
 
-    ``row_parent`` (N,): the column whose backward arc reaches each row (-1 at a root or an
-    unreached row); ``col_parent`` (N,): the row whose forward arc reaches each column (-1:
-    unreached); ``cap_row``: a root's spare vehicles, else its backward arc's flow; ``own_row``,
-    ``own_col``: each node's own request (a row's: vehicles for a sink it sends to directly).
-    Up: a node's total is its own request plus its children's totals, capped at a row.  Down:
-    each node serves its own request first, then its children in index order.  Returns
-    (grant_row, grant_col, kept_row, kept_col): what each row receives (at a root: sends),
-    what each column receives, and what each node keeps for its own request.
+    ``row_parent`` (N,): each row's column (a forward arc, uncapacitated; -1: none);
+    ``col_parent`` (N,): each column's row (a backward arc; -1: a root or a dead end);
+    ``cap_col`` (N,): a column's backward arc's flow, at a root its deficit (0 at a dead end).
+    Up: a row's total is its supply plus its child columns' totals; a column's is its child
+    rows' totals, capped.  Down: a root takes its total; each node's grant serves a row's own
+    supply first, then the children in index order.  Returns (sent_row, sent_col, used): what
+    each row sends to its column, what each column sends over its arc (at a root: into its
+    deficit), and how much of each row's supply is used.
     """
-    n = own_row.shape[0]
-    root = row_parent < 0
-    dtype = own_row.dtype
+    root = col_parent < 0
 
     def up(carry):
-        tot_col, _, _ = carry
-        req_row = own_row + _children_sum(col_parent, tot_col)
-        up_row = jnp.minimum(req_row, cap_row)
-        new_col = own_col + _children_sum(row_parent, up_row)
-        return new_col, up_row, jnp.any(new_col != tot_col)
+        tot_row, _, _ = carry
+        up_col = jnp.minimum(_children_sum(row_parent, tot_row), cap_col)
+        new_row = supply + _children_sum(col_parent, up_col)
+        return new_row, up_col, jnp.any(new_row != tot_row)
 
-    init = (own_col, jnp.minimum(own_row, cap_row), jnp.bool_(True))
-    tot_col, up_row, _ = jax.lax.while_loop(lambda c: c[2], up, init)
-    col_prefix = _sibling_prefix(col_parent, tot_col)  # among the columns of one row
-    row_prefix = _sibling_prefix(row_parent, up_row)  # among the rows of one column
-
-    def down(carry):
-        grant_row, _, _ = carry
-        left_row = grant_row - jnp.minimum(own_row, grant_row)  # after the row's own request
-        from_row = left_row[jnp.maximum(col_parent, 0)] - col_prefix
-        grant_col = jnp.where(col_parent >= 0, jnp.clip(from_row, 0, tot_col), 0)
-        left_col = grant_col - jnp.minimum(own_col, grant_col)  # after the column's own deficit
-        from_col = jnp.clip(left_col[jnp.maximum(row_parent, 0)] - row_prefix, 0, up_row)
-        new_row = jnp.where(root, up_row, jnp.where(row_parent >= 0, from_col, 0))
-        return new_row, grant_col, jnp.any(new_row != grant_row)
-
-    init = (jnp.where(root, up_row, 0), jnp.zeros(n, dtype), jnp.bool_(True))
-    grant_row, grant_col, _ = jax.lax.while_loop(lambda c: c[2], down, init)
-    return grant_row, grant_col, jnp.minimum(own_row, grant_row), jnp.minimum(own_col, grant_col)
-
-
-def _path_capacity(cap_row, row_parent, col_parent):
-    """The bottleneck of ``cap_row`` on the tree path from the root to each row."""
+    init = (supply, jnp.minimum(_children_sum(row_parent, supply), cap_col), jnp.bool_(True))
+    tot_row, up_col, _ = jax.lax.while_loop(lambda c: c[2], up, init)
+    row_prefix = _sibling_prefix(row_parent, tot_row)  # among the rows of one column
+    col_prefix = _sibling_prefix(col_parent, up_col)  # among the columns of one row
 
     def down(carry):
-        cap, _ = carry
-        above = cap[jnp.maximum(col_parent[jnp.maximum(row_parent, 0)], 0)]  # the row above the parent column
-        new = jnp.where(row_parent >= 0, jnp.minimum(cap_row, above), cap_row)
-        return new, jnp.any(new != cap)
+        sent_col, _, _ = carry
+        got_row = jnp.where(row_parent >= 0, jnp.clip(sent_col[jnp.maximum(row_parent, 0)] - row_prefix, 0, tot_row), 0)
+        left = got_row - jnp.minimum(supply, got_row)  # after the row's own supply
+        new_col = jnp.where(root, up_col, jnp.clip(left[jnp.maximum(col_parent, 0)] - col_prefix, 0, up_col))
+        return new_col, got_row, jnp.any(new_col != sent_col)
 
-    return jax.lax.while_loop(lambda c: c[1], down, (cap_row, jnp.bool_(True)))[0]
+    init = (jnp.where(root, up_col, 0), jnp.zeros_like(supply), jnp.bool_(True))
+    sent_col, sent_row, _ = jax.lax.while_loop(lambda c: c[2], down, init)
+    return sent_row, sent_col, jnp.minimum(supply, sent_row)
 
 
-def _tree_flow(x, spare, want, admissible, on_level, pred_row, pred_col, reached_col):
-    """Flow along the shortest-path tree to the sinks' ``want`` (N,), on the dense plan ``x`` (N, N).
-
-    Every row on the level (``on_level``: its tree path is admissible) offers its path's
-    bottleneck to its first sink with an admissible arc (``admissible`` (N, N)), the sink takes
-    the offers in row order up to its want; what the offers leave, each sink asks along its own
-    tree path.  So a sink is fed through many rows in one phase, not one path.  Returns the
-    new (x, spare, want).
-    """
+def _augment(x, spare, deficit, zero_t, h_row, h_col):
+    """One round of flow along a forest on the hop labels: returns the new (x, spare, deficit)."""
     n = spare.shape[0]
     idx = jnp.arange(n, dtype=jnp.int32)
-    root = pred_row < 0
-    cap_row = jnp.where(root, spare, x[idx, jnp.maximum(pred_row, 0)])
-    col_parent = jnp.where(reached_col, pred_col, -1)
-    row_parent = jnp.where(root, -1, pred_row)
-    offer = jnp.where(on_level, _path_capacity(cap_row, row_parent, col_parent), 0)
-    sink, claim = _offer_to_first(admissible & (idx[None, :] != row_parent[:, None]), offer, want)
-    claimed = jnp.zeros(n, want.dtype).at[sink].add(claim)
-    grant_row, grant_col, sent, served = _tree_grants(claim, want - claimed, cap_row, row_parent, col_parent)
-    x = x.at[idx, sink].add(sent)  # rows' direct arcs to their sinks
-    x = x.at[jnp.maximum(col_parent, 0), idx].add(jnp.where(col_parent >= 0, grant_col, 0))  # forward arcs
-    x = x.at[idx, jnp.maximum(row_parent, 0)].add(-jnp.where(row_parent >= 0, grant_row, 0))  # backward arcs
-    want = want - served - jnp.zeros(n, want.dtype).at[sink].add(sent)
-    return x, spare - jnp.where(root, grant_row, 0), want
+    down_arc = (x > 0) & (h_row[:, None] == h_col[None, :] - 1)  # (row, col): backward arcs one hop down
+    col_parent = jnp.where(down_arc, idx[:, None], n).min(0)
+    root = (h_col == 0) & (deficit > 0)
+    live = root | (col_parent < n)  # a column with a way on (labels go stale as arcs saturate)
+    row_parent = jnp.where(zero_t & live[:, None] & (h_col[:, None] == h_row[None, :] - 1), idx[:, None], n).min(0)
+    col_linked, row_linked = col_parent < n, row_parent < n
+    col_parent, row_parent = jnp.minimum(col_parent, n - 1), jnp.minimum(row_parent, n - 1)
+    cap_col = jnp.where(col_linked, x[col_parent, idx], jnp.where(root, deficit, 0))
+    supply = jnp.where(row_linked, spare, 0)
+
+    def route():
+        sent_row, sent_col, used = _forest_grants(supply, cap_col, jnp.where(row_linked, row_parent, -1),
+                                                  jnp.where(col_linked, col_parent, -1))
+        new_x = x.at[idx, row_parent].add(jnp.where(row_linked, sent_row, 0))  # forward arcs
+        new_x = new_x.at[col_parent, idx].add(-jnp.where(col_linked, sent_col, 0))  # backward arcs
+        return new_x, spare - used, deficit - jnp.where(col_linked, 0, sent_col)
+
+    # On stale labels no spare row may have a way on any more: then the round ends here.
+    return jax.lax.cond(supply.any(), route, lambda: (x, spare, deficit))
 
 
-def _direct_fill(x, spare, want, arcs, rounds):
-    """Greedy flow on admissible direct arcs ``arcs`` (N, N) from rows' ``spare`` to columns' ``want``.
+def _level_flow(x, spare, deficit, zero, max_rounds):
+    """A maximum flow from the spare rows to the deficits over the zero-cost arcs ``zero`` (N, N)
+    (and the backward arcs of ``x``): rounds of :func:`_augment`, new labels when a round moves
+    nothing; done when no spare row reaches a deficit (or after ``max_rounds``: the next phase
+    then finds this level again).  Returns the new (x, spare, deficit)."""
+    zero_t = zero.T
+    fresh_labels = lambda x, spare, deficit: _hop_labels(zero_t, x > 0, deficit, spare)  # noqa: E731
 
-    Each round every row with spare vehicles offers them all to its first admissible column
-    that still wants some, and each column takes its offers in row order up to its want (a
-    segmented prefix sum, no (N, N) cumulative sum); a few rounds settle most of a level, the
-    tree flow takes the rest.  Returns (x, spare, want left).
-    """
-    idx = jnp.arange(spare.shape[0], dtype=jnp.int32)
-    for _ in range(rounds):
-        col, give = _offer_to_first(arcs, spare, want)
-        x = x.at[idx, col].add(give)
-        spare = spare - give
-        want = want.at[col].add(-give)
-    return x, spare, want
+    def more(c):
+        _, spare, deficit, _, _, _, k, go = c
+        return go & (k < max_rounds) & jnp.any(spare > 0) & jnp.any(deficit > 0)
+
+    def round_(c):
+        x, spare, deficit, h_row, h_col, stale, k, _ = c
+        h_row, h_col = jax.lax.cond(stale, fresh_labels, lambda *_: (h_row, h_col), x, spare, deficit)
+        reached = jnp.any((spare > 0) & (h_row < NO_LABEL))
+        new = jax.lax.cond(reached, _augment, lambda x, s, d, *_: (x, s, d), x, spare, deficit, zero_t, h_row, h_col)
+        moved = jnp.any(new[1] != spare)
+        return *new, h_row, h_col, ~moved, k + 1, moved | ~stale  # after fresh labels, nothing moved: done
+
+    no_label = jnp.full(spare.shape, NO_LABEL)
+    init = (x, spare, deficit, no_label, no_label, jnp.bool_(True), jnp.int32(0), jnp.bool_(True))
+    x, spare, deficit, *_ = jax.lax.while_loop(more, round_, init)
+    return x, spare, deficit
 
 
-def primal_dual(idle, desired, cost, mask, max_phases: int, direct_rounds: int = 1) -> PrimalDualResult:
-    """Exact min-cost rebalancing on sanitised inputs (see the module docstring); vmappable."""
+def primal_dual(idle, desired, cost, mask, max_phases: int, max_rounds: int | None = None) -> PrimalDualResult:
+    """Exact min-cost rebalancing on sanitised inputs (see the module docstring); vmappable.
+    ``max_rounds``: augmenting rounds per phase (default ``4 N``)."""
     n = idle.shape[0]
+    max_rounds = 4 * n if max_rounds is None else max_rounds
     eye = jnp.eye(n, dtype=bool)
     arcs = mask[:, None] & mask[None, :]
     cost = jnp.where(arcs, jnp.where(eye, 0.0, cost), INF).astype(jnp.float32)
@@ -256,40 +233,19 @@ def primal_dual(idle, desired, cost, mask, max_phases: int, direct_rounds: int =
 
     def phase(c):
         k, x, spare, deficit, p, q, _ = c
-        rc = cost + p[:, None] - q[None, :]
-        d_row, d_col, pred_row, pred_col = _shortest_tree(rc, x > 0, spare, mask, deficit > 0)
+        d_row, d_col = _distances(cost + p[:, None] - q[None, :], x > 0, spare, mask, deficit > 0)
         nearest = jnp.min(jnp.where(deficit > 0, d_col, INF))
-        found = nearest < INF  # always, for sanitised inputs (sum(desired) <= sum(idle))
-        sink = (deficit > 0) & (d_col <= nearest) & found
-        level = jnp.where(found, nearest, 0.0)
+        level = jnp.where(nearest < INF, nearest, 0.0)  # always found, for sanitised inputs
         p = p + jnp.minimum(d_row, level)
         q = q + jnp.minimum(d_col, level)
-        # Arcs to the nearest sinks from rows on the level are now admissible (reduced cost 0):
-        # fill those from spare rows greedily, then route what is left along the tree.
-        admissible = (cost + p[:, None] - q[None, :] <= 0.0) & sink[None, :]
-        want = jnp.where(sink, deficit, 0)
-        # Most phases of heavy instances repeat a level the tree did not finish; their spare rows
-        # then have no direct admissible arc left, and the fill is skipped (one instance at a time
-        # from SEQUENTIAL_FROM regions, so this ``cond`` is a real branch there).
-        direct = admissible & (spare > 0)[:, None]
-        x, spare, want = jax.lax.cond(direct.any(), lambda: _direct_fill(x, spare, want, direct, direct_rounds),
-                                      lambda: (x, spare, want))
-        x, spare, want = jax.lax.cond(  # a level the direct fill finished needs no tree
-            want.any(), lambda: _tree_flow(x, spare, want, admissible, d_row <= level, pred_row, pred_col, d_col < INF),
-            lambda: (x, spare, want))
-        new_deficit = jnp.where(sink, want, deficit)
+        zero = (cost + p[:, None] - q[None, :] <= 0.0) & arcs
+        x, spare, new_deficit = _level_flow(x, spare, deficit, zero, max_rounds)
         return k + 1, x, spare, new_deficit, p, q, jnp.any(new_deficit != deficit)
 
     init = (jnp.int32(0), x, idle - stay, desired - stay, p, q, jnp.bool_(True))
     k, x, _, deficit, p, q, _ = jax.lax.while_loop(more, phase, init)
     flow = jnp.where(eye, 0, x)
     return PrimalDualResult(flow, -p, q, k, jnp.any(deficit > 0))
-
-
-# From this many regions a vmapped batch is solved one instance after another (``lax.map``):
-# under ``vmap`` every instance would run as many phases and Bellman-Ford rounds as the
-# slowest one of the batch (see ``benchmarks/RESULTS.md`` §1b).
-SEQUENTIAL_FROM = 32
 
 
 def _solve_one(idle, desired, cost, mask, max_phases, repair_rounds):
@@ -301,7 +257,9 @@ def _solve_one(idle, desired, cost, mask, max_phases, repair_rounds):
 
 @functools.cache
 def _one_at_a_time(max_phases: int, repair_rounds: int):
-    """``_solve_one`` that a ``vmap`` runs as a sequential ``lax.map`` over the batch."""
+    """``_solve_one`` that a ``vmap`` runs as a sequential ``lax.map`` over the batch: under ``vmap``
+    every instance would run as many phases, rounds and searches as the slowest one of the batch
+    (1.5-2.5x slower from 8 regions on; ``benchmarks/RESULTS.md`` §1b)."""
 
     @jax.custom_batching.custom_vmap
     def solve_one(idle, desired, cost, mask):
@@ -321,6 +279,4 @@ def solve(idle, desired, cost, mask, key, solver: RebalancingSolver):
     """Exact integral flow (N, N) for sanitised inputs; ``key`` is unused (deterministic)."""
     n = idle.shape[0]
     budget = 4 * n if solver.iterations is None else solver.iterations
-    if n >= SEQUENTIAL_FROM:
-        return _one_at_a_time(budget, solver.repair_rounds)(idle, desired, cost, mask)
-    return _solve_one(idle, desired, cost, mask, budget, solver.repair_rounds)
+    return _one_at_a_time(budget, solver.repair_rounds)(idle, desired, cost, mask)

@@ -71,12 +71,11 @@ def test_deterministic_and_independent_of_the_batch():
 
 
 def test_large_batches_are_solved_one_at_a_time_with_the_same_flows():
-    """From ``SEQUENTIAL_FROM`` regions a vmapped ``pd`` runs a ``lax.map``: nested vmaps, unbatched
-    arguments and single calls all give the same certified flows."""
+    """A vmapped ``pd`` runs a ``lax.map``: nested vmaps, unbatched arguments and single calls all
+    give the same certified flows."""
     from amodjax.solvers import RebalancingSolver, rebalance
-    from amodjax.solvers.primal_dual import SEQUENTIAL_FROM
 
-    n = SEQUENTIAL_FROM
+    n = 32
     rng = np.random.default_rng(3)
     inst = [random_instance(rng, n, k % 2 == 1, (1, 8)) for k in range(4)]
     idle, desired, t = (jnp.asarray(np.stack(a)) for a in zip(*inst, strict=True))
@@ -92,3 +91,49 @@ def test_large_batches_are_solved_one_at_a_time_with_the_same_flows():
         np.testing.assert_array_equal(np.asarray(one(idle[b], desired[b], t[0])), np.asarray(shared_times[b]))
     duals = _solve(idle, desired, t, mask)
     assert bool(_certify(flat, idle, desired, t, mask, duals.u, duals.v)["optimal"].all())
+
+
+def _reaches_a_deficit(x, spare, deficit, zero):
+    """Breadth-first search (NumPy) from the spare rows over zero-cost forward arcs and backward arcs."""
+    rows, cols = spare > 0, np.zeros_like(spare, bool)
+    while True:
+        new_cols = cols | zero[rows].any(0)
+        new_rows = rows | (x[:, new_cols] > 0).any(1)
+        if (new_cols == cols).all() and (new_rows == rows).all():
+            return bool((cols & (deficit > 0)).any())
+        rows, cols = new_rows, new_cols
+
+
+@pytest.mark.parametrize("n", [16, 40])
+def test_each_phase_leaves_no_zero_cost_path_to_a_deficit(n):
+    """A phase's flow is a maximum flow over its level's arcs of zero reduced cost: afterwards no spare
+    vehicle reaches a deficit at that cost (so the next phase's level is higher), and every vehicle
+    is accounted for."""
+    from amodjax.solvers.common import INF
+    from amodjax.solvers.primal_dual import _distances, _level_flow
+
+    idle, desired, t, mask = _instances(n)
+    level_flow = jax.jit(_level_flow, static_argnums=4)
+    checked = 0
+    for b in range(idle.shape[0]):
+        i, d, c, m = sanitize(idle[b], desired[b], t[b], mask[b])
+        cost = jnp.where(m[:, None] & m[None, :], jnp.where(jnp.eye(n, dtype=bool), 0.0, c), INF)
+        stay = jnp.minimum(i, d)
+        x, spare, deficit = jnp.diag(stay).astype(jnp.int32), i - stay, d - stay
+        p = q = jnp.zeros(n)
+        for _ in range(3):  # the first phases of the instance
+            if not bool((deficit > 0).any()):
+                break
+            d_row, d_col = _distances(cost + p[:, None] - q[None, :], x > 0, spare, m, deficit > 0)
+            level = jnp.min(jnp.where(deficit > 0, d_col, INF))
+            p, q = p + jnp.minimum(d_row, level), q + jnp.minimum(d_col, level)
+            zero = (cost + p[:, None] - q[None, :] <= 0) & m[:, None] & m[None, :]
+            x, spare, deficit = level_flow(x, spare, deficit, zero, 4 * n)
+            xs, ss, ds = (np.asarray(a) for a in (x, spare, deficit))
+            assert not _reaches_a_deficit(xs, ss, ds, np.asarray(zero))
+            assert (xs >= 0).all() and (ss >= 0).all() and (ds >= 0).all()
+            np.testing.assert_array_equal(xs.sum(1) + ss, np.asarray(i))
+            np.testing.assert_array_equal(xs.sum(0) + ds, np.asarray(d))
+            assert not (xs[~np.asarray(zero)] > 0).any()  # flow only on arcs of zero reduced cost
+            checked += 1
+    assert checked >= idle.shape[0]
