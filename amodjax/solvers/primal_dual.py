@@ -239,7 +239,11 @@ def primal_dual(idle, desired, cost, mask, max_phases: int, max_rounds: int | No
         p = p + jnp.minimum(d_row, level)
         q = q + jnp.minimum(d_col, level)
         zero = (cost + p[:, None] - q[None, :] <= 0.0) & arcs
-        x, spare, new_deficit = _level_flow(x, spare, deficit, zero, max_rounds)
+        # Only the deficits at this level's distance are reachable at zero cost, now and after any
+        # flow over zero-cost arcs: the level is done once they are met.
+        sink = (deficit > 0) & (d_col <= level)
+        x, spare, want = _level_flow(x, spare, jnp.where(sink, deficit, 0), zero, max_rounds)
+        new_deficit = jnp.where(sink, want, deficit)
         return k + 1, x, spare, new_deficit, p, q, jnp.any(new_deficit != deficit)
 
     init = (jnp.int32(0), x, idle - stay, desired - stay, p, q, jnp.bool_(True))
