@@ -38,6 +38,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import functools
 import json
 import sys
 import time
@@ -269,40 +270,25 @@ def training_sharding(devices: int | None, batch: int):
     return episode_sharding(devices)
 
 
-def make_validator(agent, env: AMoDEnv, episodes: int, seed: int):
-    """``validate(actor_params (S, ...), scenario) -> (S,)`` mean reward of the mean action on fixed demand seeds."""
-    keys = episode_keys(seed, episodes)
+def make_rollouts(agent, env: AMoDEnv):
+    """Per-episode KPIs on given demand seeds, one compiled function each for validation and the final evaluation:
 
-    @jax.jit
-    def validate(actor_params, scenario):
-        def one(params):
-            return episode_totals(batch_rollout(env, agent.policy(params, "mean"), keys, scenario))["reward"].mean()
-
-        return jax.vmap(one)(actor_params)
-
-    return validate
-
-
-def make_evaluator(agent, env: AMoDEnv, episodes: int, seed: int, mode: str):
-    """``evaluate(actor_params (S, ...), scenario) -> (per-seed KPIs, ED's KPIs)`` on held-out demand seeds.
-
-    Per-episode KPIs (``episodes``,) of each seed's policy (a list of S dicts) and of ED, in one
-    compiled call; the scenario is an argument, so cities of one shape share the compilation.
+    ``policies(actor_params (S, ...), keys (E,), scenario, mode) -> {kpi: (S, E)}`` (each seed's policy) and
+    ``ed(keys, scenario) -> {kpi: (E,)}``.  The keys and the scenario are arguments, so validations and the
+    evaluation share the compilation where their episode counts (and action modes) agree, and cities of one
+    shape share it too.
     """
-    keys = episode_keys(seed, episodes)
+
+    @functools.partial(jax.jit, static_argnums=3)
+    def policies(actor_params, keys, scenario, mode):
+        return jax.vmap(lambda p: episode_totals(batch_rollout(env, agent.policy(p, mode), keys, scenario)))(
+            actor_params)
 
     @jax.jit
-    def run(actor_params, scenario):
-        def totals(policy):
-            return episode_totals(batch_rollout(env, policy, keys, scenario))
+    def ed(keys, scenario):
+        return episode_totals(batch_rollout(env, equal_distribution, keys, scenario))
 
-        return jax.vmap(lambda p: totals(agent.policy(p, mode)))(actor_params), totals(equal_distribution)
-
-    def evaluate(actor_params, scenario):
-        per_seed, ed = jax.tree.map(np.asarray, run(actor_params, scenario))
-        return [{k: v[i] for k, v in per_seed.items()} for i in range(len(jax.tree.leaves(actor_params)[0]))], ed
-
-    return evaluate
+    return policies, ed
 
 
 def _gain(reward: float, ed_reward: float) -> float:
@@ -447,12 +433,11 @@ def train(args: argparse.Namespace, run: Run) -> int:
         print(f"resuming from update {int(run.state.update[0])} of {config.updates}")
     agent, _, train_chunk = make_train(config, env, run.sharding)
     chunk_seeds = jax.jit(jax.vmap(train_chunk, in_axes=(0, None, None)), static_argnums=2)
-    validate = make_validator(agent, env, args.val_episodes, args.val_seed)
+    policies, ed = make_rollouts(agent, env)
     state = agent.place(run.state)
     logs, vals, best, best_actor, prior_wall = run.logs, run.vals, run.best, run.best_actor, run.prior_wall
-    ed_run = jax.jit(lambda k, s: episode_totals(batch_rollout(env, equal_distribution, k, s))["reward"].mean())
     val_keys = episode_keys(args.val_seed, args.val_episodes)
-    ed_val = {name: float(ed_run(val_keys, sc)) for name, sc in run.cities()}  # per city
+    ed_val = {name: float(np.mean(distributed.fetch(ed(val_keys, sc)["reward"]))) for name, sc in run.cities()}
     for b in best:  # a run written before validations were scored by their gain vs ED (one city)
         if "gain_vs_ed_pct" not in b:
             b["gain_vs_ed_pct"] = _gain(b["reward"], ed_val[run.names[0]]) if b["update"] else -np.inf
@@ -484,7 +469,9 @@ def train(args: argparse.Namespace, run: Run) -> int:
             done += n
             if done % val_every == 0 or done == config.updates:
                 # every city's validation reward, scored by the mean gain vs ED over the cities
-                rewards = {name: distributed.fetch(validate(state.params["actor"], sc)) for name, sc in run.cities()}
+                actor = state.params["actor"]
+                rewards = {name: distributed.fetch(policies(actor, val_keys, sc, "mean")["reward"]).mean(1)
+                           for name, sc in run.cities()}
                 for i, d in enumerate(dirs):
                     gains = {name: _gain(float(r[i]), ed_val[name]) for name, r in rewards.items()}
                     g = float(np.mean(list(gains.values())))
@@ -521,22 +508,25 @@ def train(args: argparse.Namespace, run: Run) -> int:
         return 0
     if not writer:  # the held-out evaluation runs on process 0's devices alone
         return 0
-    return report(args, run, agent, _host(state).params["actor"], best_actor, train_wall, first_call_s, ed_val)
+    return report(args, run, (policies, ed), _host(state).params["actor"], best_actor, train_wall, first_call_s,
+                  ed_val)
 
 
-def report(args, run: Run, agent, last_actor, best_actor, train_wall: float, first_call_s, ed_val: dict) -> int:
-    """Evaluate each seed's best and last policy against ED on held-out demand, per city; write the summaries."""
-    config, env, seeds, dirs, vals, best = run.config, run.env, run.seeds, run.dirs, run.vals, run.best
-    # best and last of every seed in one compiled call per city: (2S, ...) parameters
-    both = jax.tree.map(lambda *xs: jnp.concatenate([jnp.stack(xs[:-1]), xs[-1]]), *best_actor, last_actor)
-    evaluate = make_evaluator(agent, env, args.eval_episodes, args.eval_seed, args.action)
+def report(args, run: Run, rollouts, last_actor, best_actor, train_wall: float, first_call_s, ed_val: dict) -> int:
+    """Evaluate each seed's best and last policy against ED on held-out demand, per city; write the summaries.
+    ``rollouts``: :func:`make_rollouts`'s pair, the validations' compilation."""
+    config, seeds, dirs, vals, best = run.config, run.seeds, run.dirs, run.vals, run.best
+    policies, ed_kpis = rollouts
+    keys = episode_keys(args.eval_seed, args.eval_episodes)
+    best_actor = jax.tree.map(lambda *xs: jnp.stack(xs), *best_actor)  # (S, ...), as the validations' parameters
     by_city = {}  # name -> per seed {"policy", "last", "ed", gains}
     for name, scenario in run.cities():
-        per_policy, ed = evaluate(both, scenario)
-        ed = summarize(ed)
+        per_best, per_last = (jax.tree.map(np.asarray, policies(actor, keys, scenario, args.action))
+                              for actor in (best_actor, last_actor))
+        ed = summarize(jax.tree.map(np.asarray, ed_kpis(keys, scenario)))
         by_city[name] = []
         for i in range(len(seeds)):
-            s_best, s_last = summarize(per_policy[i]), summarize(per_policy[len(seeds) + i])
+            s_best, s_last = (summarize({k: v[i] for k, v in kpis.items()}) for kpis in (per_best, per_last))
             by_city[name].append({"policy": s_best, "last": s_last, "ed": ed,
                                   "reward_gain_vs_ed_pct": gain_pct(s_best, ed),
                                   "last_reward_gain_vs_ed_pct": gain_pct(s_last, ed)})

@@ -143,7 +143,7 @@ def test_tiny_training_run_is_deterministic():
 def _train(tmp_path, name, *extra):
     out = tmp_path / name
     rc = train.main(["--scenario", "grid2x2", "--steps", "4", "--episodes", "8", "--batch", "2",
-                     "--updates-per-call", "2", "--seed", "5", "--eval-episodes", "2", "--no-progress",
+                     "--updates-per-call", "2", "--seed", "5", "--eval-episodes", "2", "--val-episodes", "2", "--no-progress",
                      "--out", str(out), *extra])
     assert rc == 0
     return out
