@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import importlib
 import os
-import subprocess
 import sys
 from pathlib import Path
 from types import SimpleNamespace
@@ -14,43 +13,44 @@ import pytest
 EXPERIMENTS = Path(__file__).resolve().parents[1] / "experiments"
 
 
-@pytest.mark.parametrize("script", ["zero_shot", "leave_one_out", "service_area", "granularity", "irregular",
-                                    "paper_tables", "a2c_learning"])
-def test_one_training_seed_is_refused_with_the_reason(script):
-    """The tables give the spread over seeds, and a one-seed run has no ``seed_<s>/`` checkpoints to evaluate."""
-    run = subprocess.run([sys.executable, str(EXPERIMENTS / f"{script}.py"), "--seeds", "1"],
-                         capture_output=True, text=True, timeout=300)
-    assert run.returncode == 2
-    assert "--seeds: must be >= 2" in run.stderr
-
-
-@pytest.mark.parametrize("pair", ["nyc_brooklyn", "nyc_brooklyn:", "chicago:chicago"])
-def test_zero_shot_refuses_a_pair_that_is_not_two_cities(pair):
-    run = subprocess.run([sys.executable, str(EXPERIMENTS / "zero_shot.py"), "--pairs", pair],
-                         capture_output=True, text=True, timeout=300)
-    assert run.returncode == 2
-    assert "write a pair of two different cities as A:B" in run.stderr
-
-
-def test_zero_shot_refuses_a_negative_demand_spread():
-    run = subprocess.run([sys.executable, str(EXPERIMENTS / "zero_shot.py"), "--demand-spread", "-1"],
-                         capture_output=True, text=True, timeout=300)
-    assert run.returncode == 2
-    assert "--demand-spread must be finite and >= 0, got -1.0" in run.stderr
-
-
-def test_leave_one_out_refuses_to_leave_out_a_city_it_does_not_train_on():
-    run = subprocess.run([sys.executable, str(EXPERIMENTS / "leave_one_out.py"), "--left-out", "rome", "atlantis"],
-                         capture_output=True, text=True, timeout=300)
-    assert run.returncode == 2
-    assert "--left-out atlantis: not among --cities" in run.stderr
-
-
 def _import_experiment(monkeypatch, name):
     """An experiment module, imported with ``XLA_FLAGS`` restored afterwards (leave_one_out sets it on import)."""
     monkeypatch.syspath_prepend(str(EXPERIMENTS))
     monkeypatch.setenv("XLA_FLAGS", os.environ.get("XLA_FLAGS", ""))
     return importlib.import_module(name)
+
+
+def _refused(monkeypatch, capsys, script, *args) -> str:
+    """``script``'s error message for the command line ``args``: it must exit with status 2 (in this process:
+    a refusal comes before any training, and a fresh interpreter per case cost seconds of imports)."""
+    main = _import_experiment(monkeypatch, script).main
+    monkeypatch.setattr(sys, "argv", [f"{script}.py", *args])
+    with pytest.raises(SystemExit) as e:
+        main()
+    assert e.value.code == 2
+    return capsys.readouterr().err
+
+@pytest.mark.parametrize("script", ["zero_shot", "leave_one_out", "service_area", "granularity", "irregular",
+                                    "paper_tables", "a2c_learning"])
+def test_one_training_seed_is_refused_with_the_reason(script, monkeypatch, capsys):
+    """The tables give the spread over seeds, and a one-seed run has no ``seed_<s>/`` checkpoints to evaluate."""
+    assert "--seeds: must be >= 2" in _refused(monkeypatch, capsys, script, "--seeds", "1")
+
+
+@pytest.mark.parametrize("pair", ["nyc_brooklyn", "nyc_brooklyn:", "chicago:chicago"])
+def test_zero_shot_refuses_a_pair_that_is_not_two_cities(pair, monkeypatch, capsys):
+    assert "write a pair of two different cities as A:B" in _refused(monkeypatch, capsys, "zero_shot", "--pairs", pair)
+
+
+def test_zero_shot_refuses_a_negative_demand_spread(monkeypatch, capsys):
+    err = _refused(monkeypatch, capsys, "zero_shot", "--demand-spread", "-1")
+    assert "--demand-spread must be finite and >= 0, got -1.0" in err
+
+
+def test_leave_one_out_refuses_to_leave_out_a_city_it_does_not_train_on(monkeypatch, capsys):
+    err = _refused(monkeypatch, capsys, "leave_one_out", "--left-out", "rome", "atlantis")
+    assert "--left-out atlantis: not among --cities" in err
+
 
 
 def test_leave_one_out_report_counts_the_targets_and_says_what_its_runtime_covers(monkeypatch):
@@ -162,8 +162,6 @@ def test_a_report_only_run_refuses_runs_of_another_budget_or_returns(monkeypatch
     assert "holds no finished run" in zero_shot.budget_difference(tmp_path / "absent", 100)
 
 
-def test_zero_shot_refuses_an_unknown_city_before_training():
-    run = subprocess.run([sys.executable, str(EXPERIMENTS / "zero_shot.py"), "--pairs", "grid4x4:atlantis"],
-                         capture_output=True, text=True, timeout=300)
-    assert run.returncode == 2
-    assert "--pairs: " in run.stderr and "atlantis" in run.stderr
+def test_zero_shot_refuses_an_unknown_city_before_training(monkeypatch, capsys):
+    err = _refused(monkeypatch, capsys, "zero_shot", "--pairs", "grid4x4:atlantis")
+    assert "--pairs: " in err and "atlantis" in err
