@@ -61,6 +61,7 @@ batch-averaged TD update; the node-local reward and the validated model selectio
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -342,12 +343,28 @@ def learn_cql(env: AMoDEnv, scenario: Scenario, key: jax.Array,
     time order, the batch's TD errors of one cell averaged.
     """
     table = empty_table(scenario, config)
-    n_batches = -(-config.episodes // config.batch)
-    reward_of = step_rewards(env, table, scenario, config.credit)
     scale = reward_scale(table, scenario)  # (K,): a node's own regions for local credit, else the root's (the city)
     scale = scale if config.credit == "local" else scale[:1]
     baseline_key, key = jax.random.split(key)
-    baseline = ed_step_reward(env, scenario, baseline_key, config.batch, reward_of)
+    baseline = ed_step_reward(env, scenario, baseline_key, config.batch, step_rewards(env, table, scenario,
+                                                                                     config.credit))
+    n_batches = -(-config.episodes // config.batch)
+    progress = jnp.arange(n_batches) / max(n_batches - 1, 1)
+    epsilons = config.epsilon + (config.epsilon_final - config.epsilon) * progress
+    batch_keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.arange(n_batches))
+    q, visits, curve = _learn(env, config, table, scenario, scale, baseline, batch_keys, epsilons)
+    return table.replace(q=q, visits=visits), curve
+
+
+@functools.partial(jax.jit, static_argnums=(0, 1))
+def _learn(env: AMoDEnv, config: CQLConfig, table: CQLTable, scenario: Scenario, scale, baseline, batch_keys,
+           epsilons):
+    """:func:`learn_cql`'s compiled part, (q, visits, curve): one compilation per environment, configuration and
+    city shape, whatever the key (several training seeds, or cities of one shape, compile once).  The inputs
+    computed outside it (reward scale, ED baseline, each batch's key and epsilon) are computed as they always were,
+    so the tables are bit for bit those of an uncompiled setup."""
+    n_batches = len(epsilons)
+    reward_of = step_rewards(env, table, scenario, config.credit)
     last = scenario.steps - 1
 
     n_val = min(config.validations, n_batches)
@@ -389,14 +406,11 @@ def learn_cql(env: AMoDEnv, scenario: Scenario, key: jax.Array,
         best = jax.tree.map(lambda new, old: jnp.where(better, new, old), (score, tables), best)
         return (tables, best), (recorded[5].sum(0).mean(), score)
 
-    progress = jnp.arange(n_batches) / max(n_batches - 1, 1)
-    epsilons = config.epsilon + (config.epsilon_final - config.epsilon) * progress
-    batch_keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.arange(n_batches))
-    run = jax.jit(lambda tables: jax.lax.scan(batch_step, (tables, (-jnp.inf, tables)),
-                                              (jnp.arange(n_batches), batch_keys, epsilons)))
-    (last_tables, (_, best_tables)), (curve, scores) = run((table.q, table.visits))
+    tables = (table.q, table.visits)
+    (last_tables, (_, best_tables)), (curve, _) = jax.lax.scan(batch_step, (tables, (-jnp.inf, tables)),
+                                                               (jnp.arange(n_batches), batch_keys, epsilons))
     q, visits = best_tables if n_val else last_tables
-    return table.replace(q=q, visits=visits), curve
+    return q, visits, curve
 
 
 def non_ed_share(env: AMoDEnv, table: CQLTable, scenario: Scenario, keys: jax.Array) -> jax.Array:
@@ -412,7 +426,8 @@ def non_ed_share(env: AMoDEnv, table: CQLTable, scenario: Scenario, keys: jax.Ar
 
 # -- registry ---------------------------------------------------------------------------------
 
-_TRAINED: dict[tuple, tuple[Scenario, CQLTable]] = {}
+# (scenario, its trained policy): the same policy object again, so its compiled evaluations are reused
+_TRAINED: dict[tuple, tuple[Scenario, Policy]] = {}
 
 
 @policy("cql", argument="EPISODES[:SEED]")
@@ -427,5 +442,5 @@ def _cql(context: PolicyContext, arg: str | None) -> Policy:
     if cached is None or cached[0] is not context.scenario:
         table = train_cql(context.env, context.scenario, jax.random.fold_in(jax.random.key(TRAINING_SEED), seed),
                           config)
-        cached = _TRAINED[cache_key] = (context.scenario, table)
-    return cql_policy(cached[1])
+        cached = _TRAINED[cache_key] = (context.scenario, cql_policy(table))
+    return cached[1]

@@ -89,8 +89,10 @@ def test_registry_entry_trains_once_and_evaluates():
     size = len(cql._TRAINED)
     registry.evaluate("cql:8", context, episodes=2, batch=2, seed=0)
     assert len(cql._TRAINED) == size
+    compiled = cql._learn._cache_size()
     registry.evaluate("cql:8:1", context, episodes=2, batch=2, seed=0)  # another training seed: another table
     assert len(cql._TRAINED) == size + 1
+    assert cql._learn._cache_size() == compiled  # ... from the same compiled training
     for bad in ("cql:0", "cql:8:", "cql:8:x", "cql:x:1"):
         with pytest.raises(ValueError, match="training seed"):
             registry.check_name(bad)
