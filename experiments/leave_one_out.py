@@ -3,7 +3,7 @@
     python experiments/leave_one_out.py [--data-dir ../shared/data] [--seeds 3] [--episodes 32000]
                                         [--batch 4] [--target-episodes 16000] [--features scale-free]
                                         [--left-out CITY ... | --left-out all] [--returns batch|ed]
-                                        [--report-only]
+                                        [--demand-spread S] [--report-only]
 
 The ten real cities are the calibrated presets with public data (``zero_shot.REAL_CITIES``; the NYC 4x4
 stand-in is left out, being a reconstruction).  For each left-out city C, A2C-GNN is trained on the
@@ -29,7 +29,10 @@ gain vs ED of the nine-city policy and of the target-trained one (mean ± std ov
 ratio; ``--left-out all`` (of the default ten) writes ``leave_one_out_all.{md,json}`` and other folds
 ``leave_one_out_<a>__<b>....{md,json}`` (:func:`results_name`); with another ``--returns`` than the
 reference's (both policies' returns standardised over each update's batch, or with ED's rewards on the same
-demand subtracted first: ``train.py --returns``) the name ends in ``_returns_<choice>``.  Training runs go
+demand subtracted first: ``train.py --returns``) the name ends in ``_returns_<choice>``.  ``--demand-spread S``
+trains the nine-city policies on reweighted demand (``train.py --demand-spread``: every training episode's
+origins and destinations scaled by random log-normal factors), in ``without_<city>_demand_spread_<S>``; the
+target-trained ones train on the city as it is; the name ends in ``_demand_spread_<S>``.  Training runs go
 to ``runs/leave_one_out/`` (give another ``--runs`` for another ``--returns``).
 """
 
@@ -59,6 +62,8 @@ from zero_shot import (  # noqa: E402
     runtime_line,
     seeds_arg,
     spread,
+    spread_tag,
+    spread_text,
 )
 from zero_shot import gain as pct  # noqa: E402
 
@@ -68,7 +73,7 @@ from amodjax.core.scenario import ScenarioError  # noqa: E402
 
 LEFT_OUT = ("nyc_brooklyn", "shenzhen_downtown_west", "chicago", "rome")  # see the docstring: the budget
 DEFAULTS = {"seeds": 3, "episodes": 32_000, "batch": 4, "target_episodes": 16_000, "features": "scale-free",
-            "returns": "episode", "cities": list(REAL_CITIES), "left_out": list(LEFT_OUT)}
+            "returns": "episode", "demand_spread": 0.0, "cities": list(REAL_CITIES), "left_out": list(LEFT_OUT)}
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "experiments" / "results"
@@ -77,13 +82,16 @@ RESULTS = ROOT / "experiments" / "results"
 def train_on(cities: list[str], out: Path, args, left_out: bool) -> Path:
     """Train on ``cities``: the others of a left-out city (``left_out``: --episodes at --batch) or the
     left-out city alone (the target-trained reference: --target-episodes at train.py's default batch).
-    With --report-only, check that the run in ``out`` was trained with that budget."""
+    The nine-city policies train on demand reweighted with ``--demand-spread``, the target-trained ones on the
+    city as it is.  With --report-only, check that the run in ``out`` was trained with that budget."""
     episodes = args.episodes if left_out else args.target_episodes
+    demand_spread = args.demand_spread if left_out else 0.0
     if args.report_only:
-        return check_budget(out, episodes, args.returns)
+        return check_budget(out, episodes, args.returns, demand_spread)
     budget = ["--episodes", str(episodes)] + (["--batch", str(args.batch)] if left_out else [])
     rc = train.main(["--scenario", *cities, "--data-dir", str(args.data_dir), "--features", args.features,
-                     "--returns", args.returns, *budget, "--seeds", str(args.seeds), "--out", str(out), "--overwrite",
+                     "--returns", args.returns, "--demand-spread", str(demand_spread), *budget,
+                     "--seeds", str(args.seeds), "--out", str(out), "--overwrite",
                      "--no-progress",
                      "--eval-episodes", "10"])  # train.py's own final check; the table's evaluation is below
     if rc != 0:
@@ -104,13 +112,15 @@ def resolve_left_out(left_out: list[str], cities: list[str]) -> list[str]:
     return list(left_out)
 
 
-def results_name(left_out: list[str], cities: list[str], returns: str = DEFAULTS["returns"]) -> str:
+def results_name(left_out: list[str], cities: list[str], returns: str = DEFAULTS["returns"],
+                 demand_spread: float = 0.0) -> str:
     """``leave_one_out`` for the default four folds of the default ten cities, ``leave_one_out_all`` for all
     ten of them (``--left-out all``), else ``leave_one_out_<a>__<b>...`` (the left-out cities in the given
     order): other folds never overwrite the default table; ``_returns_<returns>`` is appended when the returns
-    are not standardised as the reference's.  The name says only those: a run of the default folds with another
+    are not standardised as the reference's, then ``_demand_spread_<s>`` for nine-city policies trained on reweighted
+    demand.  The name says only those: a run of the default folds with another
     budget, or of the same folds with other ``--cities``, writes over its namesake."""
-    suffix = "" if returns == DEFAULTS["returns"] else f"_returns_{returns}"
+    suffix = ("" if returns == DEFAULTS["returns"] else f"_returns_{returns}") + spread_tag(demand_spread)
     if list(cities) == DEFAULTS["cities"]:
         if list(left_out) == DEFAULTS["left_out"]:
             return "leave_one_out" + suffix
@@ -145,7 +155,7 @@ def report(rows: list[dict], args, runtime_s: float, train_s: float, profiles: d
     return "\n".join([
         f"Leave-one-out over {len(args.cities)} real cities, {len(rows)} of them left out in turn: A2C-GNN trained on "
         f"the other {trained_on} together (features {args.features}, returns standardised "
-        f"{RETURNS_TEXT[args.returns]}, "
+        f"{RETURNS_TEXT[args.returns]}, {spread_text(args.demand_spread)}"
         f"{args.seeds} seeds x {args.episodes} episodes, "
         f"batch {args.batch}, round-robin over the cities) vs trained on the left-out city alone "
         f"({args.target_episodes} episodes); {EVAL_EPISODES} held-out demand seeds, paired with ED; mean ± std over "
@@ -169,12 +179,17 @@ def main() -> None:
     p.add_argument("--returns", default=DEFAULTS["returns"], choices=RETURNS,
                    help="how both policies standardise their returns (train.py --returns; default: within each "
                         "episode, as the reference)")
+    p.add_argument("--demand-spread", type=float, default=DEFAULTS["demand_spread"],
+                   help="train the nine-city policies on demand reweighted with this spread (train.py "
+                        "--demand-spread); the target-trained ones on the city as it is (default 0: unchanged)")
     p.add_argument("--cities", nargs="+", default=DEFAULTS["cities"], help="the cities (default: the ten)")
     p.add_argument("--left-out", nargs="+", default=DEFAULTS["left_out"], metavar="CITY",
                    help=f"the cities left out in turn, among --cities, or 'all' (default: {' '.join(LEFT_OUT)})")
     p.add_argument("--runs", type=Path, default=ROOT / "runs" / "leave_one_out")
     p.add_argument("--report-only", action="store_true", help="evaluate the runs already trained")
     args = p.parse_args()
+    if not 0 <= args.demand_spread < float("inf"):
+        p.error(f"--demand-spread must be finite and >= 0, got {args.demand_spread}")
     if len(set(args.cities)) < 3:
         p.error("--cities: at least three different cities (each left-out policy trains on two or more)")
     try:
@@ -184,7 +199,8 @@ def main() -> None:
         p.error(str(e))
     reuse_compilations(args.runs)
     t0 = time.perf_counter()
-    runs = {c: {"others": train_on([o for o in args.cities if o != c], args.runs / f"without_{c}", args, True),
+    tag = spread_tag(args.demand_spread)
+    runs = {c: {"others": train_on([o for o in args.cities if o != c], args.runs / f"without_{c}{tag}", args, True),
                 "target": train_on([c], args.runs / f"only_{c}", args, False)} for c in left_out}
     train_s = time.perf_counter() - t0
     if args.report_only:  # the trainings' own wall-clock times, as train.py recorded them
@@ -196,7 +212,7 @@ def main() -> None:
     text = report(rows, args, runtime, train_s, profiles)
     print("\n" + text)
     RESULTS.mkdir(parents=True, exist_ok=True)
-    name = results_name(left_out, args.cities, args.returns)
+    name = results_name(left_out, args.cities, args.returns, args.demand_spread)
     (RESULTS / f"{name}.md").write_text(text)
     doc = {"rows": rows, "args": {k: str(v) for k, v in vars(args).items()}, "runtime_s": runtime, "train_s": train_s}
     (RESULTS / f"{name}.json").write_text(json.dumps(doc, indent=2))

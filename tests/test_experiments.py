@@ -111,6 +111,13 @@ def test_leave_one_out_names_its_results_by_the_folds(monkeypatch):
     assert name(["a", "b", "c"], ["a", "b", "c"]) == "leave_one_out_a__b__c"  # other cities: named by the folds
     assert name(leave_one_out.DEFAULTS["left_out"], ten, "batch") == "leave_one_out_returns_batch"
     assert name(["rome"], ten, "batch") == "leave_one_out_rome_returns_batch"
+    assert name(["nyc_brooklyn"], ten, "ed", 1.0) == "leave_one_out_nyc_brooklyn_returns_ed_demand_spread_1"
+    assert name(leave_one_out.DEFAULTS["left_out"], ten, "episode", 0.0) == "leave_one_out"
+
+
+def test_leave_one_out_refuses_a_negative_demand_spread(monkeypatch, capsys):
+    err = _refused(monkeypatch, capsys, "leave_one_out", "--demand-spread", "-0.5")
+    assert "--demand-spread must be finite and >= 0, got -0.5" in err
 
 
 def test_zero_shot_names_its_results_and_refuses_a_repeated_pair(monkeypatch):
