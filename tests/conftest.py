@@ -25,8 +25,8 @@ def data_dir() -> Path:
 
 # The tests' programs are tiny and compiled once or twice each, so LLVM's optimisation passes cost more
 # than they save (a quarter to a third of a training test's time; on 2 cores the suite took 11-14 minutes
-# instead of 16, the spread being the machine's).  Results do not depend on it: XLA's CPU backend compiles without fast-math at
-# every level.
+# instead of 16, the spread being the machine's).  Results do not depend on it: XLA's CPU backend compiles
+# without fast-math at every level.
 FAST_COMPILE = "--xla_backend_optimization_level=0"
 CACHE_OPTIONS = {"jax_persistent_cache_min_compile_time_secs": 0.2, "jax_persistent_cache_min_entry_size_bytes": 0}
 

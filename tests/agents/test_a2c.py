@@ -109,15 +109,18 @@ def test_one_update_decreases_the_loss_on_a_fixed_batch(network):
     agent, init, _ = make_train(config, AMoDEnv())
     ts = init(jax.random.key(0), CITY)
     keys = jax.random.split(jax.random.key(1), 4)
-    obs, actions, rewards, _ = jax.vmap(lambda k: agent.collect(ts.params["actor"], k, CITY))(keys)
+    obs, actions, rewards, _ = jax.jit(jax.vmap(lambda k: agent.collect(ts.params["actor"], k, CITY)))(keys)
+
+    @jax.jit  # one compilation instead of op-by-op dispatch
+    def losses(params):
+        a, c = jax.vmap(lambda o, act, r: agent.losses(params, o, act, r, CITY))(obs, actions, rewards)
+        return a.mean(), c.mean()
 
     def loss(params):
-        a, c = jax.vmap(lambda o, act, r: agent.losses(params, o, act, r, CITY))(obs, actions, rewards)
-        return float(a.mean()), float(c.mean())
+        return tuple(float(x) for x in losses(params))
 
     before = loss(ts.params)
-    grads = jax.grad(lambda p: sum(x.mean() for x in jax.vmap(
-        lambda o, act, r: agent.losses(p, o, act, r, CITY))(obs, actions, rewards)))(ts.params)
+    grads = jax.jit(jax.grad(lambda p: sum(losses(p))))(ts.params)
     params = {}
     for part, opt in (("actor", agent.actor_opt), ("critic", agent.critic_opt)):
         upd, _ = opt.update(grads[part], opt.init(ts.params[part]), ts.params[part])
@@ -143,8 +146,8 @@ def test_tiny_training_run_is_deterministic():
 def _train(tmp_path, name, *extra):
     out = tmp_path / name
     rc = train.main(["--scenario", "grid2x2", "--steps", "4", "--episodes", "8", "--batch", "2",
-                     "--updates-per-call", "2", "--seed", "5", "--eval-episodes", "2", "--val-episodes", "2", "--no-progress",
-                     "--out", str(out), *extra])
+                     "--updates-per-call", "2", "--seed", "5", "--eval-episodes", "2", "--val-episodes", "2",
+                     "--no-progress", "--out", str(out), *extra])
     assert rc == 0
     return out
 
@@ -388,10 +391,11 @@ def test_demand_spread_trains_each_episode_on_its_own_reweighted_city():
     _, metrics = chunk(state, roomy, 1)
     key = jax.random.fold_in(state.run_key, 0)
     demand_keys = jax.random.split(jax.random.fold_in(key, DEMAND_STREAM), 2)
-    rewards = [float(agent.collect(state.params["actor"], k, reweight_demand(d, roomy, 0.8))[2].sum())
+    collect = jax.jit(agent.collect)  # compiled once for the four episodes below
+    rewards = [float(collect(state.params["actor"], k, reweight_demand(d, roomy, 0.8))[2].sum())
                for k, d in zip(jax.random.split(key, 2), demand_keys, strict=True)]
     assert float(metrics["reward"][0]) == pytest.approx(np.mean(rewards), rel=1e-5)
-    plain = [float(agent.collect(state.params["actor"], k, roomy)[2].sum()) for k in jax.random.split(key, 2)]
+    plain = [float(collect(state.params["actor"], k, roomy)[2].sum()) for k in jax.random.split(key, 2)]
     assert np.mean(plain) != pytest.approx(np.mean(rewards), rel=1e-5)  # the reweighting changed the episodes
 
 
