@@ -50,6 +50,12 @@ def pytest_configure(config):
         jax.config.update(name, value)
 
 
+def pytest_collection_modifyitems(items):
+    """The tests marked ``slow`` first (otherwise in their order): on two workers a long test started near the
+    end would leave the other worker idle."""
+    items.sort(key=lambda item: item.get_closest_marker("slow") is None)
+
+
 def pytest_unconfigure(config):
     if getattr(config, "_jax_cache", None):
         shutil.rmtree(config._jax_cache, ignore_errors=True)

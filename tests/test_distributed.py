@@ -57,6 +57,7 @@ def _two_processes(script: str, args: list[str], out0: list[str], out1: list[str
             for i, out in enumerate((out0, out1))]
 
 
+@pytest.mark.slow
 def test_training_on_two_processes_with_a_resume_equals_one_device(tmp_path):
     hosts = ["--out", str(tmp_path / "hosts")]  # the same directory: only process 0 writes
     _finish(*_two_processes("train.py", [*TRAIN, "--max-updates", "1"], hosts, hosts))
@@ -75,6 +76,7 @@ def test_training_on_two_processes_with_a_resume_equals_one_device(tmp_path):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-6)
 
 
+@pytest.mark.slow
 def test_a_sweep_over_two_processes_gives_the_single_process_results(tmp_path):
     policies = ["--policy", "ed", "mpc"]  # compiled and sharded; on the host, episodes split by process
     _finish(_start("evaluate.py", [*SWEEP, *policies, "--out", str(tmp_path / "single.json")]),
@@ -90,6 +92,7 @@ def test_a_sweep_over_two_processes_gives_the_single_process_results(tmp_path):
     assert strip(one["table"]) == strip(two["table"])
 
 
+@pytest.mark.slow
 def test_two_device_training_equals_one_device_and_compiles_once_across_chunks_and_a_resume():
     """Also with returns standardised over the batch, whose statistics span both devices' episodes."""
     script = textwrap.dedent("""

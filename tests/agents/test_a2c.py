@@ -202,6 +202,7 @@ def test_evaluate_loads_the_trained_checkpoint(tmp_path):
     assert result["reward"]["mean"] == pytest.approx(summary["final_eval"]["policy"]["reward"]["mean"], rel=1e-6)
 
 
+@pytest.mark.slow
 def test_a_checkpoint_runs_in_its_own_environment_and_refuses_another_naming_the_field(tmp_path, capsys,
                                                                                       monkeypatch):
     """The library refuses a different environment; evaluate.py adopts the checkpoint's unless told
@@ -281,6 +282,7 @@ def test_several_seeds_train_together_like_separate_runs(tmp_path):
         checkpoint.resolve(both)
 
 
+@pytest.mark.slow
 def test_resume_after_an_interruption_reproduces_the_uninterrupted_run(tmp_path):
     """Logs, validations, the last and the best checkpoint of an interrupted and resumed run equal
     the uninterrupted run's (the interruption falls inside a validation interval); checkpoint_best
@@ -412,6 +414,7 @@ def test_demand_spread_on_stacked_cities_runs_and_a_negative_one_is_refused():
             A2CConfig(demand_spread=bad)
 
 
+@pytest.mark.slow
 def test_train_cli_records_the_demand_spread_and_validates_on_the_city_itself(tmp_path):
     from amodjax.core.episode import batch_rollout, episode_keys, episode_totals
     from amodjax.policies import equal_distribution

@@ -50,6 +50,7 @@ def _rows(path):
         return list(csv.DictReader(f))
 
 
+@pytest.mark.slow
 def test_train_py_on_two_cities_logs_validates_and_evaluates_each(tmp_path, capsys):
     out = tmp_path / "two"
     rc = train.main(["--scenario", "grid2x2", "grid2x3", "--steps", "4", "--episodes", "8", "--batch", "2",

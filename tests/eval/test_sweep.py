@@ -11,6 +11,7 @@ from pathlib import Path
 
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from amodjax.cities.synthetic import grid_city
 from amodjax.cli import evaluate
@@ -54,6 +55,7 @@ def test_a_new_policy_is_one_registered_function():
         registry.POLICIES.pop("all_to_region_0")
 
 
+@pytest.mark.slow
 def test_sharded_sweep_equals_single_device(tmp_path):
     env = dict(os.environ, XLA_FLAGS=f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count=2")
     outs = []

@@ -63,6 +63,7 @@ def test_untrained_table_is_equal_distribution():
     np.testing.assert_allclose(action, equal_distribution(None, None, state, scenario), atol=1e-6)
 
 
+@pytest.mark.slow
 def test_training_is_deterministic_and_learns():
     """Same key, same table; a learning curve per batch; the greedy policy leaves ED's split."""
     scenario = grid_city(2, 2, steps=5)
@@ -80,6 +81,7 @@ def test_training_is_deterministic_and_learns():
     assert np.isfinite(run["per_episode"]["reward"]).all()
 
 
+@pytest.mark.slow
 def test_registry_entry_trains_once_and_evaluates():
     context = registry.PolicyContext(AMoDEnv(), grid_city(2, 2, steps=3))
     run = registry.evaluate("cql:8", context, episodes=2, batch=2, seed=0)
