@@ -187,7 +187,7 @@ def spread_text(demand_spread: float) -> str:
     """How the transferred policies were trained, for a table's caption."""
     if not demand_spread:
         return ""
-    return (f"the transferred policies trained on their city's demand reweighted at random, episode by episode "
+    return (f"the transferred policies trained on their training demand reweighted at random, episode by episode "
             f"(`train.py --demand-spread {demand_spread:g}`: random origin and destination factors, log-normal with "
             f"sd {demand_spread:g}), the target-trained ones on the city as it is; ")
 
