@@ -94,7 +94,8 @@ def test_a_sweep_over_two_processes_gives_the_single_process_results(tmp_path):
 
 @pytest.mark.slow
 def test_two_device_training_equals_one_device_and_compiles_once_across_chunks_and_a_resume():
-    """Also with returns standardised over the batch, whose statistics span both devices' episodes."""
+    """With returns standardised over the batch, whose statistics span both devices' episodes (a psum); the
+    per-episode default across devices is the two-process test's."""
     script = textwrap.dedent("""
         import pathlib, tempfile
         import jax, numpy as np, amodjax
@@ -105,7 +106,7 @@ def test_two_device_training_equals_one_device_and_compiles_once_across_chunks_a
         jax.monitoring.register_event_duration_secs_listener(
             lambda name, *_, **__: compiles.append(name) if name.endswith("backend_compile_duration") else None)
         env, city = amodjax.make("grid2x2", steps=4)
-        config = A2CConfig(batch=4, episodes=16, updates_per_call=1)
+        config = A2CConfig(batch=4, episodes=16, updates_per_call=1, returns="batch")
         agent, init, chunk = make_train(config, env, episode_sharding(2))
         state, _ = chunk(init(jax.random.key(0), city), city)
         path = pathlib.Path(tempfile.mkdtemp()) / "c.msgpack"
@@ -120,21 +121,13 @@ def test_two_device_training_equals_one_device_and_compiles_once_across_chunks_a
         close = all(np.allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-6)
                     for a, b in zip(jax.tree.leaves(one.params), jax.tree.leaves(state.params)))
         print("devices", len(jax.tree.leaves(state.params)[0].sharding.device_set), "equal", close)
-        # returns standardised over the batch: the statistics are summed across the devices (psum)
-        config = A2CConfig(batch=4, episodes=16, updates_per_call=1, returns="batch")
-        two = make_train(config, env, episode_sharding(2))
-        one = make_train(config, env)
-        two, one = (c(i(jax.random.key(0), city), city)[0] for _, i, c in (two, one))
-        print("batch returns equal", all(np.allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-6)
-                                         for a, b in zip(jax.tree.leaves(one.params), jax.tree.leaves(two.params))))
     """)
     proc = subprocess.run([sys.executable, "-c", script], env={**os.environ, **TWO_DEVICES}, cwd=ROOT,
                           capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr
-    recompiled, devices, batch_returns = proc.stdout.splitlines()[-3:]
+    recompiled, devices = proc.stdout.splitlines()[-2:]
     assert recompiled == "recompiled 0"
     assert devices == "devices 2 equal True"  # parameters on both devices, equal to one device's
-    assert batch_returns == "batch returns equal True"
 
 
 def _args(**kw) -> argparse.Namespace:
