@@ -225,7 +225,8 @@ def test_a_checkpoint_runs_in_its_own_environment_and_refuses_another_naming_the
         env = row["env"]
         assert (env["matching_objective"], env["clip_matching_reward"], env["features"]) == ("profit", False,
                                                                                            "scale_free")
-    assert evaluate.main([*common[:-5], "--episodes", "1", "--matching-objective", "profit"]) == 0  # agrees
+    assert evaluate.main([*common[:-5], "--episodes", "2", "--batch", "2", "--matching-objective", "profit"]) == 0
+    # (agrees)
     capsys.readouterr()
     assert evaluate.main([*common, "--clip"]) == 2
     err = capsys.readouterr().err
@@ -243,7 +244,7 @@ def test_a_checkpoint_runs_in_its_own_environment_and_refuses_another_naming_the
 def test_a_cnn_checkpoint_refuses_another_grid_with_the_same_size(tmp_path):
     from amodjax.agents.a2c import policy_from_checkpoint
 
-    run = _train(tmp_path, "cnn", "--network", "cnn", "--eval-episodes", "1")
+    run = _train(tmp_path, "cnn", "--network", "cnn")
     with pytest.raises(ValueError, match="CNN for the \\(2, 2\\) grid"):
         policy_from_checkpoint(run, AMoDEnv(), grid_city(1, 4, steps=4))
 
