@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import importlib
 import os
+import signal
 import sys
 from pathlib import Path
 from types import SimpleNamespace
@@ -11,6 +12,7 @@ from types import SimpleNamespace
 import pytest
 
 EXPERIMENTS = Path(__file__).resolve().parents[1] / "experiments"
+REFUSAL_S = 60  # seconds a refusal may take (it comes before any training)
 
 
 def _import_experiment(monkeypatch, name):
@@ -25,8 +27,18 @@ def _refused(monkeypatch, capsys, script, *args) -> str:
     a refusal comes before any training, and a fresh interpreter per case cost seconds of imports)."""
     main = _import_experiment(monkeypatch, script).main
     monkeypatch.setattr(sys, "argv", [f"{script}.py", *args])
-    with pytest.raises(SystemExit) as e:
-        main()
+
+    def too_long(*_):  # a script that does not refuse would go on to train
+        raise TimeoutError(f"{script} {' '.join(args)}: no refusal within {REFUSAL_S} s")
+
+    previous = signal.signal(signal.SIGALRM, too_long)
+    signal.alarm(REFUSAL_S)
+    try:
+        with pytest.raises(SystemExit) as e:
+            main()
+    finally:
+        signal.alarm(0)
+        signal.signal(signal.SIGALRM, previous)
     assert e.value.code == 2
     return capsys.readouterr().err
 
