@@ -3,7 +3,7 @@
     python experiments/leave_one_out.py [--data-dir ../shared/data] [--seeds 3] [--episodes 32000]
                                         [--batch 4] [--target-episodes 16000] [--features scale-free]
                                         [--left-out CITY ... | --left-out all] [--returns batch|ed]
-                                        [--demand-spread S] [--report-only]
+                                        [--demand-spread S] [--report-only | --reuse]
 
 The ten real cities are the calibrated presets with public data (``zero_shot.REAL_CITIES``; the NYC 4x4
 stand-in is left out, being a reconstruction).  For each left-out city C, A2C-GNN is trained on the
@@ -33,7 +33,8 @@ demand subtracted first: ``train.py --returns``) the name ends in ``_returns_<ch
 trains the nine-city policies on reweighted demand (``train.py --demand-spread``: every training episode's
 origins and destinations scaled by random log-normal factors), in ``without_<city>_demand_spread_<S>``; the
 target-trained ones train on the city as it is; the name ends in ``_demand_spread_<S>``.  Training runs go
-to ``runs/leave_one_out/`` (give another ``--runs`` for another ``--returns``).
+to ``runs/leave_one_out/`` (give another ``--runs`` for another ``--returns``); ``--reuse`` trains only the runs
+not there yet (or of another budget or options), so the target-trained runs serve every ``--demand-spread``.
 """
 
 from __future__ import annotations
@@ -53,6 +54,7 @@ from zero_shot import (  # noqa: E402
     REAL_CITIES,
     RETURNS_TEXT,
     WITHIN_PCT,
+    budget_difference,
     check_budget,
     command_options,
     evaluate_on,
@@ -83,11 +85,14 @@ def train_on(cities: list[str], out: Path, args, left_out: bool) -> Path:
     """Train on ``cities``: the others of a left-out city (``left_out``: --episodes at --batch) or the
     left-out city alone (the target-trained reference: --target-episodes at train.py's default batch).
     The nine-city policies train on demand reweighted with ``--demand-spread``, the target-trained ones on the
-    city as it is.  With --report-only, check that the run in ``out`` was trained with that budget."""
+    city as it is.  With --report-only, check that the run in ``out`` was trained with that budget; with --reuse,
+    train only if it was not."""
     episodes = args.episodes if left_out else args.target_episodes
     demand_spread = args.demand_spread if left_out else 0.0
     if args.report_only:
         return check_budget(out, episodes, args.returns, demand_spread)
+    if args.reuse and budget_difference(out, episodes, args.returns, demand_spread) is None:
+        return out
     budget = ["--episodes", str(episodes)] + (["--batch", str(args.batch)] if left_out else [])
     rc = train.main(["--scenario", *cities, "--data-dir", str(args.data_dir), "--features", args.features,
                      "--returns", args.returns, "--demand-spread", str(demand_spread), *budget,
@@ -162,7 +167,8 @@ def report(rows: list[dict], args, runtime_s: float, train_s: float, profiles: d
         "seeds.", "", *lines, "",
         f"{trained_on.capitalize()}-city policy within {WITHIN_PCT:g}% of the target-trained one on {within} of "
         f"{len(rows)} left-out cities; above ED on every seed on {above} of {len(rows)}.",
-        "", *profile_lines(profiles), "", runtime_line(runtime_s, train_s, command, args.report_only), ""])
+        "", *profile_lines(profiles), "", runtime_line(runtime_s, train_s, command, args.report_only,
+                                                                                args.reuse), ""])
 
 
 def main() -> None:
@@ -187,9 +193,14 @@ def main() -> None:
                    help=f"the cities left out in turn, among --cities, or 'all' (default: {' '.join(LEFT_OUT)})")
     p.add_argument("--runs", type=Path, default=ROOT / "runs" / "leave_one_out")
     p.add_argument("--report-only", action="store_true", help="evaluate the runs already trained")
+    p.add_argument("--reuse", action="store_true",
+                   help="reuse the finished runs in --runs of this budget and these options instead of retraining "
+                        "them")
     args = p.parse_args()
     if not 0 <= args.demand_spread < float("inf"):
         p.error(f"--demand-spread must be finite and >= 0, got {args.demand_spread}")
+    if args.report_only and args.reuse:
+        p.error("--report-only and --reuse: give one (--report-only trains nothing)")
     if len(set(args.cities)) < 3:
         p.error("--cities: at least three different cities (each left-out policy trains on two or more)")
     try:
@@ -203,7 +214,7 @@ def main() -> None:
     runs = {c: {"others": train_on([o for o in args.cities if o != c], args.runs / f"without_{c}{tag}", args, True),
                 "target": train_on([c], args.runs / f"only_{c}", args, False)} for c in left_out}
     train_s = time.perf_counter() - t0
-    if args.report_only:  # the trainings' own wall-clock times, as train.py recorded them
+    if args.report_only or args.reuse:  # the trainings' own wall-clock times, as train.py recorded them
         train_s = sum(json.loads((run / "summary.json").read_text())["wall_s"]
                       for pair in runs.values() for run in pair.values())
     rows = [city_row(c, evaluate_on(c, runs[c], args.seeds, args.data_dir, args.runs / f"eval_{c}.json"),

@@ -77,7 +77,7 @@ def test_leave_one_out_report_counts_the_targets_and_says_what_its_runtime_cover
              row("far", [101.0, 101.0, 101.0], [110.0, 110.0, 110.0])]  # 8.2% short of the target-trained
     cities = [r["city"] for r in rows]
     profiles = {c: {"imbalance": 0.25, "max_revenue_share": 2.0} for c in cities}
-    args = SimpleNamespace(**leave_one_out.DEFAULTS, report_only=False)
+    args = SimpleNamespace(**leave_one_out.DEFAULTS, report_only=False, reuse=False)
     args.cities, args.left_out, args.episodes = cities, cities, 8000
     text = leave_one_out.report(rows, args, runtime_s=600.0, train_s=540.0, profiles=profiles)
     table = [line for line in text.splitlines() if line.split(" |")[0][2:] in cities]
@@ -125,6 +125,27 @@ def test_leave_one_out_names_its_results_by_the_folds(monkeypatch):
     assert name(["rome"], ten, "batch") == "leave_one_out_rome_returns_batch"
     assert name(["nyc_brooklyn"], ten, "ed", 1.0) == "leave_one_out_nyc_brooklyn_returns_ed_demand_spread_1"
     assert name(leave_one_out.DEFAULTS["left_out"], ten, "episode", 0.0) == "leave_one_out"
+
+
+def test_leave_one_out_reuses_a_finished_run_of_the_same_budget_and_trains_another(monkeypatch, tmp_path):
+    """``--reuse``: the Brooklyn-trained run of an earlier invocation serves a nine-city run with a demand spread
+    (the target-trained runs never use one); a run of other options is trained again."""
+    leave_one_out = _import_experiment(monkeypatch, "leave_one_out")
+    trained = []
+    monkeypatch.setattr(leave_one_out.train, "main", lambda argv: trained.append(argv) or 0)
+    run = tmp_path / "only_nyc_brooklyn"
+    (run / "seed_0").mkdir(parents=True)
+    (run / "summary.json").write_text('{"episodes": 16000, "wall_s": 1.0}')
+    (run / "seed_0" / "summary.json").write_text('{"config": {"a2c": {"returns": "ed", "demand_spread": 0.0}}}')
+    args = SimpleNamespace(**leave_one_out.DEFAULTS, report_only=False, reuse=True, data_dir=tmp_path)
+    args.returns, args.demand_spread = "ed", 1.0
+    assert leave_one_out.train_on(["nyc_brooklyn"], run, args, left_out=False) == run
+    assert trained == []  # reused: the target-trained run has no spread, whatever --demand-spread says
+    assert leave_one_out.train_on(["chicago", "rome"], tmp_path / "without_x", args, left_out=True)
+    assert len(trained) == 1 and trained[0][trained[0].index("--demand-spread") + 1] == "1.0"
+    args.returns = "batch"  # another objective: trained again
+    leave_one_out.train_on(["nyc_brooklyn"], run, args, left_out=False)
+    assert len(trained) == 2
 
 
 def test_leave_one_out_refuses_a_negative_demand_spread(monkeypatch, capsys):
@@ -184,3 +205,8 @@ def test_a_report_only_run_refuses_runs_of_another_budget_or_returns(monkeypatch
 def test_zero_shot_refuses_an_unknown_city_before_training(monkeypatch, capsys):
     err = _refused(monkeypatch, capsys, "zero_shot", "--pairs", "grid4x4:atlantis")
     assert "--pairs: " in err and "atlantis" in err
+
+
+def test_leave_one_out_refuses_report_only_with_reuse(monkeypatch, capsys):
+    err = _refused(monkeypatch, capsys, "leave_one_out", "--report-only", "--reuse")
+    assert "--report-only and --reuse: give one" in err
