@@ -360,9 +360,10 @@ def learn_cql(env: AMoDEnv, scenario: Scenario, key: jax.Array,
 def _learn(env: AMoDEnv, config: CQLConfig, table: CQLTable, scenario: Scenario, scale, baseline, batch_keys,
            epsilons):
     """:func:`learn_cql`'s compiled part, (q, visits, curve): one compilation per environment, configuration and
-    city shape, whatever the key (several training seeds, or cities of one shape, compile once).  The inputs
-    computed outside it (reward scale, ED baseline, each batch's key and epsilon) are computed as they always were,
-    so the tables are bit for bit those of an uncompiled setup."""
+    city shape, whatever the key (several training seeds, or cities of one shape, compile once).  The reward
+    scale, ED baseline, batch keys and epsilons are computed outside it, as before it was compiled whole; the city's
+    arrays are arguments, not constants XLA can fold, so a table may differ from the earlier code's in float32's
+    last digits (measured: <= 2.4e-7, benchmarks/RESULTS.md §6)."""
     n_batches = len(epsilons)
     reward_of = step_rewards(env, table, scenario, config.credit)
     last = scenario.steps - 1
