@@ -56,6 +56,7 @@ from zero_shot import (  # noqa: E402
     WITHIN_PCT,
     budget_difference,
     check_budget,
+    check_demand_spread,
     command_options,
     evaluate_on,
     load_profiles,
@@ -197,8 +198,7 @@ def main() -> None:
                    help="reuse the finished runs in --runs of this budget and these options instead of retraining "
                         "them")
     args = p.parse_args()
-    if not 0 <= args.demand_spread < float("inf"):
-        p.error(f"--demand-spread must be finite and >= 0, got {args.demand_spread}")
+    check_demand_spread(p, args.demand_spread)
     if args.report_only and args.reuse:
         p.error("--report-only and --reuse: give one (--report-only trains nothing)")
     if len(set(args.cities)) < 3:

@@ -92,6 +92,12 @@ def check_budget(out: Path, episodes: int, returns: str = "episode", demand_spre
     return out
 
 
+def check_demand_spread(parser: argparse.ArgumentParser, demand_spread: float) -> None:
+    """``--demand-spread``: finite and >= 0, or the parser's error (exit status 2)."""
+    if not 0 <= demand_spread < float("inf"):
+        parser.error(f"--demand-spread must be finite and >= 0, got {demand_spread}")
+
+
 def spread_tag(demand_spread: float) -> str:
     """``_demand_spread_<s>`` for runs and results of policies trained on reweighted demand ("" for none)."""
     return f"_demand_spread_{demand_spread:g}" if demand_spread else ""
@@ -253,8 +259,7 @@ def main() -> None:
                    help="reuse the finished runs in --runs of this budget and these options instead of retraining "
                         "them (training is deterministic on one machine and number of devices)")
     args = p.parse_args()
-    if not 0 <= args.demand_spread < float("inf"):
-        p.error(f"--demand-spread must be finite and >= 0, got {args.demand_spread}")
+    check_demand_spread(p, args.demand_spread)
     pairs = [tuple(pair) for pair in args.pairs]
     if repeated := repeated_pairs(pairs):
         p.error(f"--pairs {' '.join(repeated)}: a pair already given (each pair runs both ways)")
