@@ -92,6 +92,7 @@ class A2CConfig:
     final_lr_fraction: float = 1.0  # both learning rates decay linearly to this fraction over the run (1: constant)
     returns: str = "episode"  # standardise returns within each episode (the reference), over the "batch", or "ed"
     demand_spread: float = 0.0  # > 0: each training episode's demand reweighted at random (amodjax.core.augment)
+    demand_volume: float = 0.0  # > 0: and its total scaled by a random log-normal factor with this sd (ibid.)
     grid_shape: tuple[int, int] | None = None
     ed_start: bool = True  # MLP/CNN actors start at ED's mean action (amodjax.agents.networks); the GCN ignores it
 
@@ -113,8 +114,9 @@ class A2CConfig:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         if self.returns not in RETURNS:
             raise ValueError(f"returns must be one of {RETURNS}, got {self.returns!r}")
-        if not 0 <= self.demand_spread < float("inf"):
-            raise ValueError(f"demand_spread must be finite and >= 0, got {self.demand_spread}")
+        for name in ("demand_spread", "demand_volume"):
+            if not 0 <= getattr(self, name) < float("inf"):
+                raise ValueError(f"{name} must be finite and >= 0, got {getattr(self, name)}")
         if not 0 <= self.final_lr_fraction <= 1:
             raise ValueError(f"final_lr_fraction must be in [0, 1], got {self.final_lr_fraction}")
         if self.max_grad_norm is not None and not self.max_grad_norm > 0:
@@ -132,6 +134,11 @@ class A2CConfig:
     @property
     def updates(self) -> int:
         return self.episodes // self.batch
+
+    @property
+    def reweights_demand(self) -> bool:
+        """Whether training episodes run on reweighted demand (``demand_spread`` or ``demand_volume``)."""
+        return self.demand_spread > 0 or self.demand_volume > 0
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -412,8 +419,8 @@ class A2C:
         the batch as for one city.  ``metrics["reward_by_city"]`` (C,) is each city's mean
         episode reward in the update (NaN for a city with no episode in it).
 
-        With ``demand_spread > 0`` every episode's city has its demand reweighted at random first
-        (:func:`amodjax.core.augment.reweight_demand`; give ``scenario`` the sampler of
+        With ``demand_spread > 0`` or ``demand_volume > 0`` every episode's city has its demand
+        reweighted at random first (:func:`amodjax.core.augment.reweight_demand`; give ``scenario`` the sampler of
         :func:`~amodjax.core.augment.with_headroom`, else the larger rates are capped).
         """
         cfg = self.config
@@ -423,11 +430,12 @@ class A2C:
             n_cities = scenario.initial_idle.shape[0]
             cities = (ts.update * cfg.batch + jnp.arange(cfg.batch)) % n_cities
             scenario = city(scenario, cities)  # (B, ...): each episode's own city
-        if cfg.demand_spread > 0:  # each episode's own reweighting of its city's demand
+        if cfg.reweights_demand:  # each episode's own reweighting of its city's demand
             if not is_stacked(scenario):
                 scenario = jax.tree.map(lambda x: jnp.broadcast_to(x, (cfg.batch, *x.shape)), scenario)
             demand_keys = jax.random.split(jax.random.fold_in(key, DEMAND_STREAM), cfg.batch)
-            scenario = jax.vmap(reweight_demand, in_axes=(0, 0, None))(demand_keys, scenario, cfg.demand_spread)
+            scenario = jax.vmap(reweight_demand, in_axes=(0, 0, None, None))(
+                demand_keys, scenario, cfg.demand_spread, cfg.demand_volume)
         grads, stats = self.episode_gradients(ts.params, jax.random.split(key, cfg.batch), scenario)
         new_params, new_opt = {}, {}
         for part, opt in (("actor", self.actor_opt), ("critic", self.critic_opt)):

@@ -101,6 +101,10 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="reweight each training episode's demand by random origin and destination factors, "
                         "log-normal with this sd (amodjax.core.augment; validation and evaluation see the "
                         "city itself). Default 0: the city as it is")
+    t.add_argument("--demand-volume", type=float,
+                   help="scale each training episode's whole demand by a random log-normal factor with this sd "
+                        "(clipped at 2 sd; with or without --demand-spread), so the fleet meets more or fewer "
+                        "requests than in its city. Default 0")
     t.add_argument("--ed-start", action=argparse.BooleanOptionalAction,
                    help="MLP/CNN actors start at equal distribution's mean action (default; faithful: no; "
                         "ignored by gcn)")
@@ -150,7 +154,8 @@ def a2c_config(args: argparse.Namespace, scenario: Scenario) -> A2CConfig:
     explicit = dict(episodes=args.episodes, batch=args.batch, actor_lr=args.actor_lr, critic_lr=args.critic_lr,
                     min_concentration=args.min_concentration, max_grad_norm=args.max_grad_norm,
                     entropy_coef=args.entropy_coef, final_lr_fraction=args.final_lr_fraction,
-                    returns=args.returns, demand_spread=args.demand_spread, ed_start=args.ed_start)
+                    returns=args.returns, demand_spread=args.demand_spread,
+                    demand_volume=args.demand_volume, ed_start=args.ed_start)
     overrides = {**lr, **{k: v for k, v in explicit.items() if v is not None}}
     return replace(base, network=args.network, gamma=args.gamma, updates_per_call=args.updates_per_call,
                    grid_shape=grid_shape(scenario) if args.network == "cnn" else None, **overrides)
@@ -337,7 +342,7 @@ def prepare(args: argparse.Namespace) -> Run:
     """Check every option, the output directory and (``--resume``) the run to continue; raise ``ValueError``."""
     names, scenario = training_cities(args)
     config = a2c_config(args, scenario)
-    if config.demand_spread > 0:
+    if config.reweights_demand:
         scenario = with_headroom(scenario)  # the reweighted rates reach FACTOR_MAX times the largest
     seeds = training_seeds(args)
     val_every = validation_interval(args, config)

@@ -12,6 +12,11 @@ with ``z, w`` standard normal clipped to +-2 and ``Z`` the demand-weighted mean 
 that send more than they receive and the reverse, on the city's own graph, fleet, prices and
 travel times.  ``s`` (the spread) = 0 is the city itself.
 
+A second, optional factor scales the whole episode's demand, ``v = exp(u g)`` with ``g`` standard
+normal clipped to +-2 (``u``, the volume spread; 0: none), so the same fleet meets more or fewer
+requests than in its city: the ten real cities' fleets range from 2.8 to 10.2 times the requests of
+one step (``amodjax.core.scenario.demand_profile``), and a policy trained at one ratio sees only it.
+
 Shapes: one city's arrays as in :class:`amodjax.core.scenario.Scenario` (``vmap`` for several).
 """
 
@@ -26,6 +31,7 @@ from amodjax.core.scenario import Scenario
 
 FACTOR_MAX = 4.0  # a cell's rate grows at most 4x (with_headroom widens the Poisson sampler once for that)
 CLIP_SD = 2.0  # the log-factors are clipped at 2 standard deviations: no region's demand vanishes or explodes
+VOLUME_STREAM = 1  # the volume factor's key: fold_in(key, 1), so the spread's factors do not depend on it
 
 
 def demand_factors(key: jax.Array, num_regions: int, spread: float) -> jax.Array:
@@ -36,8 +42,14 @@ def demand_factors(key: jax.Array, num_regions: int, spread: float) -> jax.Array
     return jnp.exp(spread * z)[:, None] * jnp.exp(spread * w)[None, :]
 
 
-def reweight_demand(key: jax.Array, scenario: Scenario, spread: float) -> Scenario:
-    """The city with its rates times ``f_ij`` (module docstring) and ``expected_revenue`` to match.
+def volume_factor(key: jax.Array, volume: float) -> jax.Array:
+    """() the episode's demand scale ``exp(volume g)``, ``g`` standard normal clipped at ``CLIP_SD``."""
+    return jnp.exp(volume * jnp.clip(jax.random.normal(jax.random.fold_in(key, VOLUME_STREAM)), -CLIP_SD, CLIP_SD))
+
+
+def reweight_demand(key: jax.Array, scenario: Scenario, spread: float, volume: float = 0.0) -> Scenario:
+    """The city with its rates times ``f_ij`` (times ``v`` with a ``volume`` spread; module docstring)
+    and ``expected_revenue`` to match.  Each cell's factor is capped at ``FACTOR_MAX``.
 
     Prices, times, the graph and the fleet are unchanged (so are the price rankings: they rank
     destinations by price, not by rate).  No rate exceeds what the scenario's Poisson sampler draws
@@ -48,7 +60,10 @@ def reweight_demand(key: jax.Array, scenario: Scenario, spread: float) -> Scenar
     factors = demand_factors(key, scenario.num_regions, spread)
     window = rate[: scenario.steps].sum(0)  # (N, N) expected requests of the episode
     mean = (window * factors).sum() / jnp.maximum(window.sum(), 1e-30)
-    factors = jnp.minimum(factors / mean, FACTOR_MAX)
+    factors = factors / mean
+    if volume:
+        factors = factors * volume_factor(key, volume)
+    factors = jnp.minimum(factors, FACTOR_MAX)
     rate = jnp.minimum(rate * factors, exact_rate_limit(scenario.poisson))
     return scenario.replace(demand_rate=rate, expected_revenue=(rate * scenario.price).sum(-1))
 

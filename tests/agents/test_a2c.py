@@ -382,20 +382,21 @@ def test_final_lr_fraction_outside_zero_one_is_refused():
 
 
 def test_demand_spread_trains_each_episode_on_its_own_reweighted_city():
-    """With ``demand_spread`` an update's episode i runs on ``reweight_demand(key_i, city)``, ``key_i`` from the
-    update's own demand stream: the update's reward in the metrics is those episodes' (with the ED baseline on)."""
+    """With ``demand_spread`` (and ``demand_volume``) an update's episode i runs on ``reweight_demand(key_i, city)``,
+    ``key_i`` from the update's own demand stream: the update's reward in the metrics is those episodes' (with the
+    ED baseline on)."""
     from amodjax.agents.a2c import DEMAND_STREAM
     from amodjax.core.augment import reweight_demand, with_headroom
 
     roomy = with_headroom(CITY)
-    config = dataclasses.replace(TINY, demand_spread=0.8, returns="ed")
+    config = dataclasses.replace(TINY, demand_spread=0.8, demand_volume=0.3, returns="ed")
     agent, init, chunk = make_train(config, AMoDEnv())
     state = init(jax.random.key(4), roomy)
     _, metrics = chunk(state, roomy, 1)
     key = jax.random.fold_in(state.run_key, 0)
     demand_keys = jax.random.split(jax.random.fold_in(key, DEMAND_STREAM), 2)
     collect = jax.jit(agent.collect)  # compiled once for the four episodes below
-    rewards = [float(collect(state.params["actor"], k, reweight_demand(d, roomy, 0.8))[2].sum())
+    rewards = [float(collect(state.params["actor"], k, reweight_demand(d, roomy, 0.8, 0.3))[2].sum())
                for k, d in zip(jax.random.split(key, 2), demand_keys, strict=True)]
     assert float(metrics["reward"][0]) == pytest.approx(np.mean(rewards), rel=1e-5)
     plain = [float(collect(state.params["actor"], k, roomy)[2].sum()) for k in jax.random.split(key, 2)]
@@ -411,8 +412,10 @@ def test_demand_spread_on_stacked_cities_runs_and_a_negative_one_is_refused():
     _, metrics = chunk(init(jax.random.key(0), both), both)
     assert np.isfinite(np.asarray(metrics["reward_by_city"])).all()
     for bad in (-0.1, float("inf"), float("nan")):
-        with pytest.raises(ValueError, match="demand_spread must be finite and >= 0"):
-            A2CConfig(demand_spread=bad)
+        for name in ("demand_spread", "demand_volume"):
+            with pytest.raises(ValueError, match=f"{name} must be finite and >= 0"):
+                A2CConfig(**{name: bad})
+    assert A2CConfig(demand_volume=0.5).reweights_demand and not A2CConfig().reweights_demand
 
 
 @pytest.mark.slow

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from amodjax.cities.synthetic import grid_city
-from amodjax.core.augment import FACTOR_MAX, reweight_demand, with_headroom
+from amodjax.core.augment import CLIP_SD, FACTOR_MAX, reweight_demand, volume_factor, with_headroom
 from amodjax.core.demand import MAX_RATE, PoissonPlan, exact_rate_limit, poisson_terms
 from amodjax.core.scenario import demand_profile, pad, stack
 
@@ -48,6 +48,25 @@ def test_no_rate_grows_beyond_the_clip_and_the_draw_follows_the_key():
     a, b = (np.asarray(reweight_demand(jax.random.key(k), CITY, 0.5).demand_rate) for k in (5, 5))
     np.testing.assert_array_equal(a, b)
     assert not np.allclose(a, np.asarray(reweight_demand(jax.random.key(6), CITY, 0.5).demand_rate))
+
+
+def test_the_volume_factor_scales_every_rate_alike_and_leaves_the_spread_draw_unchanged():
+    roomy = with_headroom(CITY)
+    for seed in range(8):
+        key = jax.random.key(seed)
+        v = float(volume_factor(key, 0.4))
+        assert np.exp(-0.4 * CLIP_SD) * (1 - 1e-6) <= v <= np.exp(0.4 * CLIP_SD) * (1 + 1e-6)
+        # volume alone: the city's rates times one factor (and its revenue), nothing else changes
+        scaled = reweight_demand(key, roomy, 0.0, 0.4)
+        np.testing.assert_allclose(np.asarray(scaled.demand_rate), v * np.asarray(CITY.demand_rate), rtol=1e-5)
+        np.testing.assert_allclose(np.asarray(scaled.expected_revenue), v * np.asarray(CITY.expected_revenue),
+                                   rtol=1e-5)
+        # with the spread: the spread's own factors, from the same key, times v, capped at FACTOR_MAX
+        both, spread_only = (np.asarray(reweight_demand(key, roomy, 0.2, u).demand_rate) for u in (0.4, 0.0))
+        cap = FACTOR_MAX * np.asarray(CITY.demand_rate)
+        np.testing.assert_allclose(both, np.minimum(v * spread_only, cap), rtol=1e-5)
+    draws = [float(volume_factor(jax.random.key(k), 0.5)) for k in range(64)]
+    assert min(draws) < 0.8 and max(draws) > 1.25  # both more and fewer requests than the city's
 
 
 def test_a_wider_spread_makes_a_balanced_city_more_lopsided():
