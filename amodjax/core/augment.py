@@ -15,7 +15,8 @@ travel times.  ``s`` (the spread) = 0 is the city itself.
 A second, optional factor scales the whole episode's demand, ``v = exp(u g)`` with ``g`` standard
 normal clipped to +-2 (``u``, the volume spread; 0: none), so the same fleet meets more or fewer
 requests than in its city: the ten real cities' fleets range from 2.8 to 10.2 times the requests of
-one step (``amodjax.core.scenario.demand_profile``), and a policy trained at one ratio sees only it.
+one step (the fleet over the expected requests per step; ``benchmarks/RESULTS.md`` §7), and a policy
+trained at one ratio sees only it.
 
 Shapes: one city's arrays as in :class:`amodjax.core.scenario.Scenario` (``vmap`` for several).
 """
