@@ -24,6 +24,8 @@ reward gain vs ED, and ``summary.json``'s ``final_eval.by_city`` holds each city
 Model selection: every ``--val-every`` updates the policy's mean action is evaluated on fixed
 validation demand seeds (disjoint from training and from the final evaluation), paired with ED;
 ``checkpoint_best`` is the best validated policy, and ``checkpoint:RUN_DIR`` loads it.
+``--val-demand-spread S`` adds each city with its demand reweighted (fixed factors per validation
+episode, :func:`amodjax.core.augment.reweight_demand`) to the validation sets the gain is averaged over.
 ``--resume`` continues an interrupted run from its last checkpoint exactly as if it had not
 been interrupted (log, validations and best checkpoint included).  ``--init CHECKPOINT`` starts
 from a trained policy's networks instead of random ones (fine-tuning, or a curriculum: a policy
@@ -52,11 +54,11 @@ from tqdm import tqdm
 
 from amodjax import distributed
 from amodjax.agents import checkpoint
-from amodjax.agents.a2c import A2C, RETURNS, A2CConfig, grid_shape, make_train
+from amodjax.agents.a2c import A2C, DEMAND_STREAM, RETURNS, A2CConfig, grid_shape, make_train
 from amodjax.agents.networks import KINDS
 from amodjax.cli.options import add_scenario_args, env_config_from_args, scenario_from_args, seed_arg
 from amodjax.configs import differences
-from amodjax.core.augment import with_headroom
+from amodjax.core.augment import reweight_demand, with_headroom
 from amodjax.core.env import AMoDEnv
 from amodjax.core.episode import ACTION_MODES, batch_rollout, episode_keys, episode_totals
 from amodjax.core.scenario import Scenario, ScenarioError, city, stack
@@ -135,6 +137,11 @@ def parse_args(argv=None) -> argparse.Namespace:
                         f"{VALIDATIONS_PER_RUN} per run)")
     v.add_argument("--val-episodes", type=int, default=16, help="validation episodes (fixed demand seeds)")
     v.add_argument("--val-seed", type=seed_arg, default=2_000_000, help="validation demand seeds (not trained on)")
+    v.add_argument("--val-demand-spread", type=float, default=0.0,
+                   help="also validate on each city with its demand reweighted as --demand-spread does, once per "
+                        "validation episode (fixed factors), and pick the best checkpoint by the mean gain vs ED "
+                        "over the cities as they are and reweighted (a policy robust to the pattern of demand). "
+                        "Default 0: the cities as they are")
     e = p.add_argument_group("final evaluation")
     e.add_argument("--eval-episodes", type=int, default=50)
     e.add_argument("--eval-seed", type=seed_arg, default=1_000_000, help="demand seeds not used in training")
@@ -338,6 +345,18 @@ class Run:
         return [(name, city(self.scenario, c)) for c, name in enumerate(self.names)]
 
 
+def validation_sets(run: Run, keys: jax.Array, spread: float) -> list[tuple[str, Scenario]]:
+    """(label, scenario) of every validation set: each city as it is and, with a ``spread``, each city
+    reweighted (``<name>~reweighted``): validation episode ``i`` gets the factors of ``fold_in(keys[i],
+    DEMAND_STREAM)``, the same at every validation (a stacked scenario: one city per episode)."""
+    sets = run.cities()
+    if not spread:
+        return sets
+    demand_keys = jax.vmap(lambda k: jax.random.fold_in(k, DEMAND_STREAM))(keys)
+    reweight = jax.jit(jax.vmap(reweight_demand, in_axes=(0, None, None)), static_argnums=2)
+    return sets + [(f"{name}~reweighted", reweight(demand_keys, with_headroom(sc), spread)) for name, sc in sets]
+
+
 def prepare(args: argparse.Namespace) -> Run:
     """Check every option, the output directory and (``--resume``) the run to continue; raise ``ValueError``."""
     names, scenario = training_cities(args)
@@ -352,13 +371,17 @@ def prepare(args: argparse.Namespace) -> Run:
     for name in ("val_episodes", "eval_episodes"):
         if getattr(args, name) < 1:
             raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+    if not np.isfinite(args.val_demand_spread) or args.val_demand_spread < 0:
+        raise ValueError(f"--val-demand-spread must be a finite number >= 0, got {args.val_demand_spread}")
     env = AMoDEnv(env_config_from_args(args))
     out: Path = args.out
     dirs = [out] if len(seeds) == 1 else [out / f"seed_{s}" for s in seeds]
     inits = None if args.init is None else init_checkpoints(args.init, seeds)
     base_meta = {"a2c": config.to_dict(), "env": env.config.to_dict(), "scenario": scenario_meta(args),
                  "num_regions": scenario.num_regions, "init": None if args.init is None else str(args.init),
-                 "validation": {"every": val_every, "episodes": args.val_episodes, "seed": args.val_seed}}
+                 "validation": {"every": val_every, "episodes": args.val_episodes, "seed": args.val_seed,
+                                # only when set: runs from before the option resume unchanged
+                                **({"demand_spread": args.val_demand_spread} if args.val_demand_spread else {})}}
     existing = [d / f for d in dict.fromkeys([out, *dirs]) for f in RUN_FILES if (d / f).exists()]
     if args.resume and args.overwrite:
         raise ValueError("--resume and --overwrite exclude each other")
@@ -442,12 +465,13 @@ def train(args: argparse.Namespace, run: Run) -> int:
     state = agent.place(run.state)
     logs, vals, best, best_actor, prior_wall = run.logs, run.vals, run.best, run.best_actor, run.prior_wall
     val_keys = episode_keys(args.val_seed, args.val_episodes)
-    ed_val = {name: float(np.mean(distributed.fetch(ed(val_keys, sc)["reward"]))) for name, sc in run.cities()}
+    val_sets = validation_sets(run, val_keys, args.val_demand_spread)
+    ed_val = {name: float(np.mean(distributed.fetch(ed(val_keys, sc)["reward"]))) for name, sc in val_sets}
     for b in best:  # a run written before validations were scored by their gain vs ED (one city)
         if "gain_vs_ed_pct" not in b:
             b["gain_vs_ed_pct"] = _gain(b["reward"], ed_val[run.names[0]]) if b["update"] else -np.inf
     log_fields = LOG_FIELDS + ([f"reward:{name}" for name in run.names] if len(run.names) > 1 else [])
-    val_fields = VAL_FIELDS + ([f"gain_vs_ed_pct:{name}" for name in run.names] if len(run.names) > 1 else [])
+    val_fields = VAL_FIELDS + ([f"gain_vs_ed_pct:{name}" for name in ed_val] if len(ed_val) > 1 else [])
     done = int(run.state.update[0])
     stop_at = config.updates if args.max_updates is None else min(config.updates, done + args.max_updates)
     bar = tqdm(total=config.updates, initial=done, unit="upd", disable=not (args.progress and writer),
@@ -473,10 +497,10 @@ def train(args: argparse.Namespace, run: Run) -> int:
                                     **{k: f"{float(metrics[k][i, j]):.6g}" for k in LOG_FIELDS[3:]}, **by_city})
             done += n
             if done % val_every == 0 or done == config.updates:
-                # every city's validation reward, scored by the mean gain vs ED over the cities
+                # every validation set's reward, scored by the mean gain vs ED over the sets
                 actor = state.params["actor"]
                 rewards = {name: distributed.fetch(policies(actor, val_keys, sc, "mean")["reward"]).mean(1)
-                           for name, sc in run.cities()}
+                           for name, sc in val_sets}
                 for i, d in enumerate(dirs):
                     gains = {name: _gain(float(r[i]), ed_val[name]) for name, r in rewards.items()}
                     g = float(np.mean(list(gains.values())))
@@ -553,7 +577,7 @@ def report(args, run: Run, rollouts, last_actor, best_actor, train_wall: float, 
             "episodes_per_s": len(seeds) * config.episodes / max(train_wall, 1e-9),
             "config": {**run.base_meta, "seed": s},
             "validation": {"every": run.val_every, "episodes": args.val_episodes, "seed": args.val_seed,
-                           "ed": ed_val[run.names[0]] if len(run.names) == 1 else ed_val,
+                           "ed": ed_val[run.names[0]] if len(ed_val) == 1 else ed_val,
                            "best_update": best[i]["update"], "best_reward": best[i]["reward"],
                            "best_gain_vs_ed_pct": best[i]["gain_vs_ed_pct"],
                            "last_reward": history[-1][1],

@@ -21,7 +21,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from amodjax.core.env import AMoDEnv, EnvState
-from amodjax.core.scenario import Scenario
+from amodjax.core.scenario import Scenario, is_stacked
 from amodjax.core.sums import ordered_sum
 
 Policy = Callable[[jax.Array, jax.Array, EnvState, Scenario], jax.Array]
@@ -106,8 +106,10 @@ def rollout(env: AMoDEnv, policy: Policy, key: jax.Array, scenario: Scenario,
 
 def batch_rollout(env: AMoDEnv, policy: Policy, keys: jax.Array, scenario: Scenario,
                   record: Record = record_kpis) -> Any:
-    """:func:`rollout` vmapped over ``keys`` (B,); recorded arrays (B, T, ...)."""
-    return jax.vmap(lambda k: rollout(env, policy, k, scenario, record))(keys)
+    """:func:`rollout` vmapped over ``keys`` (B,); recorded arrays (B, T, ...).  A stacked ``scenario``
+    (:func:`~amodjax.core.scenario.stack`, B cities) gives each episode its own city."""
+    per_episode = 0 if is_stacked(scenario) else None
+    return jax.vmap(lambda k, sc: rollout(env, policy, k, sc, record), in_axes=(0, per_episode))(keys, scenario)
 
 
 def episode_totals(infos: dict[str, jax.Array]) -> dict[str, jax.Array]:

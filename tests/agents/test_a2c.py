@@ -431,3 +431,31 @@ def test_train_cli_records_the_demand_spread_and_validates_on_the_city_itself(tm
     keys = episode_keys(summary["validation"]["seed"], summary["validation"]["episodes"])
     ed = episode_totals(batch_rollout(AMoDEnv(), equal_distribution, keys, plain))["reward"].mean()
     assert summary["validation"]["ed"] == pytest.approx(float(ed), rel=1e-6)
+
+
+@pytest.mark.slow
+def test_val_demand_spread_adds_the_reweighted_city_to_the_validation_score(tmp_path, capsys):
+    from amodjax.agents.a2c import DEMAND_STREAM
+    from amodjax.core.augment import reweight_demand, with_headroom
+    from amodjax.core.episode import batch_rollout, episode_keys, episode_totals
+    from amodjax.policies import equal_distribution
+
+    out = _train(tmp_path, "val_spread", "--val-demand-spread", "1")
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["config"]["validation"]["demand_spread"] == 1.0  # a resumed run must validate the same way
+    # ED's validation reward on the reweighted sets: validation episode i on the city reweighted by its own key
+    plain = with_headroom(load_scenario("grid2x2", steps=4))
+    keys = episode_keys(summary["validation"]["seed"], summary["validation"]["episodes"])
+    ed = [float(episode_totals(batch_rollout(AMoDEnv(), equal_distribution, k[None],
+                                             reweight_demand(jax.random.fold_in(k, DEMAND_STREAM), plain, 1.0)))
+                ["reward"][0]) for k in keys]
+    assert summary["validation"]["ed"]["grid2x2~reweighted"] == pytest.approx(np.mean(ed), rel=1e-5)
+    assert summary["validation"]["ed"]["grid2x2~reweighted"] != pytest.approx(summary["validation"]["ed"]["grid2x2"])
+    with (out / "validation.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    for r in rows:  # the score is the mean of both sets' gains
+        assert float(r["gain_vs_ed_pct"]) == pytest.approx(
+            (float(r["gain_vs_ed_pct:grid2x2"]) + float(r["gain_vs_ed_pct:grid2x2~reweighted"])) / 2, abs=0.02)
+    assert train.main(["--scenario", "grid2x2", "--steps", "4", "--episodes", "8", "--val-demand-spread", "-1",
+                       "--out", str(tmp_path / "bad")]) == 2
+    assert "--val-demand-spread must be a finite number >= 0, got -1.0" in capsys.readouterr().err

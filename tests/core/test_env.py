@@ -159,6 +159,20 @@ def test_batch_equals_per_episode():
             np.testing.assert_allclose(np.asarray(batch[k][b]), np.asarray(one[k]), rtol=1e-6, err_msg=k)
 
 
+def test_a_stacked_scenario_gives_each_episode_of_a_batch_its_own_city():
+    from amodjax.core.scenario import stack
+
+    env = E.AMoDEnv()
+    cities = [grid_city(3, 3, steps=8, vehicles_per_region=v, seed=s) for v, s in ((6, 1), (3, 2))]
+    keys = jax.random.split(jax.random.key(5), 2)
+    batch = jax.jit(lambda k, sc: batch_rollout(env, equal_distribution, k, sc))(keys, stack(cities))
+    for b, c in enumerate(cities):
+        one = rollout(env, equal_distribution, keys[b], c)
+        for k in one:
+            np.testing.assert_allclose(np.asarray(batch[k][b]), np.asarray(one[k]), rtol=1e-6, err_msg=k)
+    assert not np.allclose(np.asarray(batch["fleet"][0]), np.asarray(batch["fleet"][1]))
+
+
 def test_episode_ends_after_T_steps():
     env = E.AMoDEnv()
     obs, state = env.reset(jax.random.key(0), CITY)
