@@ -25,7 +25,8 @@ Model selection: every ``--val-every`` updates the policy's mean action is evalu
 validation demand seeds (disjoint from training and from the final evaluation), paired with ED;
 ``checkpoint_best`` is the best validated policy, and ``checkpoint:RUN_DIR`` loads it.
 ``--val-demand-spread S`` adds each city with its demand reweighted (fixed factors per validation
-episode, :func:`amodjax.core.augment.reweight_demand`) to the validation sets the gain is averaged over.
+episode, :func:`amodjax.core.augment.reweight_demand`) to the validation sets the gain is averaged over,
+``--val-scenario C ...`` cities that are not trained on.
 ``--resume`` continues an interrupted run from its last checkpoint exactly as if it had not
 been interrupted (log, validations and best checkpoint included).  ``--init CHECKPOINT`` starts
 from a trained policy's networks instead of random ones (fine-tuning, or a curriculum: a policy
@@ -44,7 +45,7 @@ import functools
 import json
 import sys
 import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import jax
@@ -142,6 +143,10 @@ def parse_args(argv=None) -> argparse.Namespace:
                         "validation episode (fixed factors), and pick the best checkpoint by the mean gain vs ED "
                         "over the cities as they are and reweighted (a policy robust to the pattern of demand). "
                         "Default 0: the cities as they are")
+    v.add_argument("--val-scenario", nargs="+", default=[], metavar="CITY",
+                   help="also validate on these cities, never trained on (presets, files or synthetic names, any "
+                        "size), and pick the best checkpoint by the mean gain vs ED over every validation set: "
+                        "model selection for a policy meant to transfer, without the city it will be used on")
     e = p.add_argument_group("final evaluation")
     e.add_argument("--eval-episodes", type=int, default=50)
     e.add_argument("--eval-seed", type=seed_arg, default=1_000_000, help="demand seeds not used in training")
@@ -337,6 +342,7 @@ class Run:
     best: list[dict]
     best_actor: list  # actor parameters (host) of each seed's best validated policy, None before any
     prior_wall: float
+    held_out: list = field(default_factory=list)  # (name, scenario) of the --val-scenario cities
 
     def cities(self) -> list[tuple[str, Scenario]]:
         """(name, scenario) of every city trained on (stacked cities keep their common padding)."""
@@ -346,15 +352,16 @@ class Run:
 
 
 def validation_sets(run: Run, keys: jax.Array, spread: float) -> list[tuple[str, Scenario]]:
-    """(label, scenario) of every validation set: each city as it is and, with a ``spread``, each city
-    reweighted (``<name>~reweighted``): validation episode ``i`` gets the factors of ``fold_in(keys[i],
-    DEMAND_STREAM)``, the same at every validation (a stacked scenario: one city per episode)."""
+    """(label, scenario) of every validation set: each city trained on as it is; with a ``spread``, each of
+    them reweighted (``<name>~reweighted``): validation episode ``i`` gets the factors of ``fold_in(keys[i],
+    DEMAND_STREAM)``, the same at every validation (a stacked scenario: one city per episode); then the
+    held-out cities (``--val-scenario``) as they are."""
     sets = run.cities()
-    if not spread:
-        return sets
-    demand_keys = jax.vmap(lambda k: jax.random.fold_in(k, DEMAND_STREAM))(keys)
-    reweight = jax.jit(jax.vmap(reweight_demand, in_axes=(0, None, None)), static_argnums=2)
-    return sets + [(f"{name}~reweighted", reweight(demand_keys, with_headroom(sc), spread)) for name, sc in sets]
+    if spread:
+        demand_keys = jax.vmap(lambda k: jax.random.fold_in(k, DEMAND_STREAM))(keys)
+        reweight = jax.jit(jax.vmap(reweight_demand, in_axes=(0, None, None)), static_argnums=2)
+        sets += [(f"{name}~reweighted", reweight(demand_keys, with_headroom(sc), spread)) for name, sc in sets]
+    return sets + run.held_out
 
 
 def prepare(args: argparse.Namespace) -> Run:
@@ -373,6 +380,13 @@ def prepare(args: argparse.Namespace) -> Run:
             raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
     if not np.isfinite(args.val_demand_spread) or args.val_demand_spread < 0:
         raise ValueError(f"--val-demand-spread must be a finite number >= 0, got {args.val_demand_spread}")
+    trained_on = set(names) & set(args.val_scenario)
+    if trained_on or len(set(args.val_scenario)) != len(args.val_scenario):
+        raise ValueError(f"--val-scenario must list other cities than --scenario, each once: "
+                         f"{sorted(trained_on) or args.val_scenario}")
+    if args.val_scenario and config.network != "gcn":
+        raise ValueError(f"--val-scenario needs --network gcn (an {config.network} is sized to the cities trained on)")
+    held_out = [(name, scenario_from_args(args, name)) for name in args.val_scenario]
     env = AMoDEnv(env_config_from_args(args))
     out: Path = args.out
     dirs = [out] if len(seeds) == 1 else [out / f"seed_{s}" for s in seeds]
@@ -381,7 +395,8 @@ def prepare(args: argparse.Namespace) -> Run:
                  "num_regions": scenario.num_regions, "init": None if args.init is None else str(args.init),
                  "validation": {"every": val_every, "episodes": args.val_episodes, "seed": args.val_seed,
                                 # only when set: runs from before the option resume unchanged
-                                **({"demand_spread": args.val_demand_spread} if args.val_demand_spread else {})}}
+                                **({"demand_spread": args.val_demand_spread} if args.val_demand_spread else {}),
+                                **({"scenarios": list(args.val_scenario)} if args.val_scenario else {})}}
     existing = [d / f for d in dict.fromkeys([out, *dirs]) for f in RUN_FILES if (d / f).exists()]
     if args.resume and args.overwrite:
         raise ValueError("--resume and --overwrite exclude each other")
@@ -397,7 +412,7 @@ def prepare(args: argparse.Namespace) -> Run:
     run = Run(names, scenario, config, env, seeds, dirs, val_every, sharding, base_meta,
               [] if args.resume else existing, state, [[] for _ in seeds], [[] for _ in seeds],
               [{"reward": -np.inf, "gain_vs_ed_pct": -np.inf, "update": 0} for _ in seeds], [None for _ in seeds],
-              0.0)
+              0.0, held_out)
     return resume(run) if args.resume else run
 
 
