@@ -26,7 +26,8 @@ validation demand seeds (disjoint from training and from the final evaluation), 
 ``checkpoint_best`` is the best validated policy, and ``checkpoint:RUN_DIR`` loads it.
 ``--val-demand-spread S`` adds each city with its demand reweighted (fixed factors per validation
 episode, :func:`amodjax.core.augment.reweight_demand`) to the validation sets the gain is averaged over,
-``--val-scenario C ...`` cities that are not trained on.
+``--val-scenario C ...`` cities that are not trained on; ``--keep-validated`` keeps every validated
+policy (``validated/checkpoint_<update>.msgpack``), to compare selection rules afterwards.
 ``--resume`` continues an interrupted run from its last checkpoint exactly as if it had not
 been interrupted (log, validations and best checkpoint included).  ``--init CHECKPOINT`` starts
 from a trained policy's networks instead of random ones (fine-tuning, or a curriculum: a policy
@@ -143,6 +144,9 @@ def parse_args(argv=None) -> argparse.Namespace:
                         "validation episode (fixed factors), and pick the best checkpoint by the mean gain vs ED "
                         "over the cities as they are and reweighted (a policy robust to the pattern of demand). "
                         "Default 0: the cities as they are")
+    v.add_argument("--keep-validated", action="store_true",
+                   help=f"keep every validated policy as {VALIDATED}/checkpoint_<update>.msgpack in each seed's "
+                        "directory (for studies of model selection; about 20 per run)")
     v.add_argument("--val-scenario", nargs="+", default=[], metavar="CITY",
                    help="also validate on these cities, never trained on (presets, files or synthetic names, any "
                         "size), and pick the best checkpoint by the mean gain vs ED over every validation set: "
@@ -260,6 +264,7 @@ def _write_csv(path: Path, fields: list[str], rows: list[dict]) -> None:
     atomic_write_text(path, "\n".join(lines) + "\n")
 
 
+VALIDATED = "validated"  # --keep-validated: every validated policy, checkpoint_<update>.msgpack
 RUN_FILES = (checkpoint.LAST, checkpoint.BEST, "log.csv", "validation.csv", "summary.json")
 
 
@@ -398,6 +403,7 @@ def prepare(args: argparse.Namespace) -> Run:
                                 **({"demand_spread": args.val_demand_spread} if args.val_demand_spread else {}),
                                 **({"scenarios": list(args.val_scenario)} if args.val_scenario else {})}}
     existing = [d / f for d in dict.fromkeys([out, *dirs]) for f in RUN_FILES if (d / f).exists()]
+    existing += [f for d in dirs for f in sorted((d / VALIDATED).glob("checkpoint_*.msgpack"))]
     if args.resume and args.overwrite:
         raise ValueError("--resume and --overwrite exclude each other")
     if existing and not args.resume and not args.overwrite:
@@ -530,6 +536,9 @@ def train(args: argparse.Namespace, run: Run) -> int:
                         if writer:
                             checkpoint.save(d / checkpoint.BEST, _seed_slice(host, i),
                                             {**run.base_meta, "seed": seeds[i], "wall_s": wall, "best": best[i]})
+                    if writer and args.keep_validated:
+                        checkpoint.save(d / VALIDATED / f"checkpoint_{done}.msgpack", _seed_slice(host, i),
+                                        {**run.base_meta, "seed": seeds[i], "wall_s": wall, "best": best[i]})
             # the log first, then the checkpoint: a resumed run truncates the log to its checkpoint
             for i, d in enumerate(dirs if writer else []):
                 _write_csv(d / "log.csv", log_fields, logs[i])

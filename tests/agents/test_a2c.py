@@ -459,3 +459,20 @@ def test_val_demand_spread_adds_the_reweighted_city_to_the_validation_score(tmp_
     assert train.main(["--scenario", "grid2x2", "--steps", "4", "--episodes", "8", "--val-demand-spread", "-1",
                        "--out", str(tmp_path / "bad")]) == 2
     assert "--val-demand-spread must be a finite number >= 0, got -1.0" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_keep_validated_keeps_each_validated_policy_and_overwrite_removes_them(tmp_path):
+    out = _train(tmp_path, "keep", "--keep-validated", "--val-every", "2")
+    with (out / "validation.csv").open() as f:
+        updates = [int(r["update"]) for r in csv.DictReader(f)]
+    kept = sorted(int(p.stem.split("_")[1]) for p in (out / train.VALIDATED).glob("checkpoint_*.msgpack"))
+    assert kept == updates == [2, 4]
+    best = json.loads((out / "summary.json").read_text())["validation"]["best_update"]
+    template = make_train(TINY, AMoDEnv())[1](jax.random.key(0), CITY)
+    same = checkpoint.load(out / train.VALIDATED / f"checkpoint_{best}.msgpack", template)[0]
+    ref = checkpoint.load(out / checkpoint.BEST, template)[0]
+    for x, y in zip(jax.tree.leaves(same.params), jax.tree.leaves(ref.params), strict=True):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))  # the best is one of the kept policies
+    _train(tmp_path, "keep", "--overwrite")  # a run without the option leaves no stale policies behind
+    assert not list((out / train.VALIDATED).glob("checkpoint_*.msgpack"))
