@@ -210,3 +210,43 @@ def test_zero_shot_refuses_an_unknown_city_before_training(monkeypatch, capsys):
 def test_leave_one_out_refuses_report_only_with_reuse(monkeypatch, capsys):
     err = _refused(monkeypatch, capsys, "leave_one_out", "--report-only", "--reuse")
     assert "--report-only and --reuse: give one" in err
+
+
+@pytest.mark.slow
+def test_model_selection_rules_pick_their_best_validation_and_the_target_bounds_them(monkeypatch, tmp_path, capsys):
+    import json
+
+    from amodjax.cli import evaluate, train
+
+    run = tmp_path / "run"
+    assert train.main(["--scenario", "grid2x2", "--steps", "4", "--episodes", "12", "--batch", "2",
+                       "--updates-per-call", "2", "--val-every", "2", "--seeds", "2", "--eval-episodes", "2",
+                       "--val-episodes", "2", "--no-progress", "--keep-validated", "--val-demand-spread", "1",
+                       "--val-scenario", "grid3x2", "--out", str(run)]) == 0
+    module = _import_experiment(monkeypatch, "model_selection")
+    monkeypatch.setattr(sys, "argv", ["model_selection.py", "--run", str(run), "--target", "grid3x3",
+                                      "--results-dir", str(tmp_path)])
+    module.main()
+    out = json.loads((tmp_path / "model_selection_run_on_grid3x3.json").read_text())
+    rules, seeds = out["rules"], out["per_seed"]
+    assert set(rules) == {"trained", "reweighted", "held_out", "all", "last", "oracle"}
+    for s, seed in enumerate(seeds):
+        val, target = seed["validation_gain_pct"], seed["target_gain_pct"]
+        for rule in ("trained", "reweighted", "held_out", "all"):
+            score = [sum(val[v][i] for v in rules[rule]["sets"]) for i in range(len(seed["updates"]))]
+            assert rules[rule]["updates"][s] == seed["updates"][score.index(max(score))]
+            assert rules[rule]["target_gain_pct"][s] <= rules["oracle"]["target_gain_pct"][s]
+        assert rules["oracle"]["target_gain_pct"][s] == max(target)
+        assert rules["last"]["updates"][s] == seed["updates"][-1] == 6
+    assert rules["trained"]["sets"] == ["grid2x2"] and rules["held_out"]["sets"] == ["grid3x2"]
+    # a kept policy's gain on the target is what evaluate.py gives it, on the same demand seeds
+    capsys.readouterr()
+    kept = run / "seed_1" / train.VALIDATED / "checkpoint_4.msgpack"
+    assert evaluate.main(["--scenario", "grid3x3", "--policy", "ed", f"checkpoint:{kept}", "--episodes", "50",
+                          "--batch", "50", "--seed", str(out["seed"]), "--out", str(tmp_path / "e.json")]) == 0
+    ed, policy = (r["reward"]["mean"] for r in json.loads((tmp_path / "e.json").read_text())["results"])
+    assert ed == pytest.approx(out["ed_reward"], rel=1e-6)
+    assert seeds[1]["target_gain_pct"][1] == pytest.approx(100 * (policy - ed) / abs(ed), abs=1e-3)
+    # a city the run validated on is no target
+    assert "was trained or validated on" in _refused(monkeypatch, capsys, "model_selection", "--run", str(run),
+                                                       "--target", "grid3x2")
