@@ -433,46 +433,53 @@ def test_train_cli_records_the_demand_spread_and_validates_on_the_city_itself(tm
     assert summary["validation"]["ed"] == pytest.approx(float(ed), rel=1e-6)
 
 
+
 @pytest.mark.slow
-def test_val_demand_spread_adds_the_reweighted_city_to_the_validation_score(tmp_path, capsys):
+def test_validation_sets_reweighted_and_held_out_and_the_kept_policies(tmp_path, capsys):
+    """--val-demand-spread adds the city reweighted, --val-scenario a city not trained on, to the sets the
+    validation score averages; --keep-validated keeps every validated policy (--overwrite removes them)."""
     from amodjax.agents.a2c import DEMAND_STREAM
     from amodjax.core.augment import reweight_demand, with_headroom
     from amodjax.core.episode import batch_rollout, episode_keys, episode_totals
     from amodjax.policies import equal_distribution
 
-    out = _train(tmp_path, "val_spread", "--val-demand-spread", "1")
+    out = _train(tmp_path, "val", "--val-demand-spread", "1", "--val-scenario", "grid2x3", "--keep-validated",
+                 "--val-every", "2")
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["config"]["validation"]["demand_spread"] == 1.0  # a resumed run must validate the same way
-    # ED's validation reward on the reweighted sets: validation episode i on the city reweighted by its own key
+    # a resumed run must validate the same way; trained and evaluated on the one city
+    assert summary["config"]["validation"]["demand_spread"] == 1.0
+    assert summary["config"]["validation"]["scenarios"] == ["grid2x3"]
+    assert summary["cities"] == ["grid2x2"] and "by_city" not in summary["final_eval"]
+    # ED's validation reward on the reweighted set: validation episode i on the city reweighted by its own key
     plain = with_headroom(load_scenario("grid2x2", steps=4))
     keys = episode_keys(summary["validation"]["seed"], summary["validation"]["episodes"])
     ed = [float(episode_totals(batch_rollout(AMoDEnv(), equal_distribution, k[None],
                                              reweight_demand(jax.random.fold_in(k, DEMAND_STREAM), plain, 1.0)))
                 ["reward"][0]) for k in keys]
-    assert summary["validation"]["ed"]["grid2x2~reweighted"] == pytest.approx(np.mean(ed), rel=1e-5)
-    assert summary["validation"]["ed"]["grid2x2~reweighted"] != pytest.approx(summary["validation"]["ed"]["grid2x2"])
+    eds = summary["validation"]["ed"]
+    assert sorted(eds) == ["grid2x2", "grid2x2~reweighted", "grid2x3"]
+    assert eds["grid2x2~reweighted"] == pytest.approx(np.mean(ed), rel=1e-5)
+    assert eds["grid2x2~reweighted"] != pytest.approx(eds["grid2x2"])
     with (out / "validation.csv").open() as f:
         rows = list(csv.DictReader(f))
-    for r in rows:  # the score is the mean of both sets' gains
-        assert float(r["gain_vs_ed_pct"]) == pytest.approx(
-            (float(r["gain_vs_ed_pct:grid2x2"]) + float(r["gain_vs_ed_pct:grid2x2~reweighted"])) / 2, abs=0.02)
-    assert train.main(["--scenario", "grid2x2", "--steps", "4", "--episodes", "8", "--val-demand-spread", "-1",
-                       "--out", str(tmp_path / "bad")]) == 2
-    assert "--val-demand-spread must be a finite number >= 0, got -1.0" in capsys.readouterr().err
-
-
-@pytest.mark.slow
-def test_keep_validated_keeps_each_validated_policy_and_overwrite_removes_them(tmp_path):
-    out = _train(tmp_path, "keep", "--keep-validated", "--val-every", "2")
-    with (out / "validation.csv").open() as f:
-        updates = [int(r["update"]) for r in csv.DictReader(f)]
+    for r in rows:  # the score is the mean of the three sets' gains
+        assert float(r["gain_vs_ed_pct"]) == pytest.approx(np.mean(
+            [float(r[f"gain_vs_ed_pct:{name}"]) for name in eds]), abs=0.02)
     kept = sorted(int(p.stem.split("_")[1]) for p in (out / train.VALIDATED).glob("checkpoint_*.msgpack"))
-    assert kept == updates == [2, 4]
-    best = json.loads((out / "summary.json").read_text())["validation"]["best_update"]
+    assert kept == [int(r["update"]) for r in rows] == [2, 4]
     template = make_train(TINY, AMoDEnv())[1](jax.random.key(0), CITY)
-    same = checkpoint.load(out / train.VALIDATED / f"checkpoint_{best}.msgpack", template)[0]
-    ref = checkpoint.load(out / checkpoint.BEST, template)[0]
-    for x, y in zip(jax.tree.leaves(same.params), jax.tree.leaves(ref.params), strict=True):
+    same = checkpoint.load(out / train.VALIDATED / f"checkpoint_{summary['validation']['best_update']}.msgpack",
+                           template)[0]
+    for x, y in zip(jax.tree.leaves(same.params), jax.tree.leaves(checkpoint.load(out / checkpoint.BEST,
+                                                                                  template)[0].params), strict=True):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))  # the best is one of the kept policies
-    _train(tmp_path, "keep", "--overwrite")  # a run without the option leaves no stale policies behind
+    _train(tmp_path, "val", "--overwrite", "--max-updates", "2")  # without the option: no stale policies left
     assert not list((out / train.VALIDATED).glob("checkpoint_*.msgpack"))
+    capsys.readouterr()
+    for extra, message in ((["--val-demand-spread", "-1"], "--val-demand-spread must be a finite number >= 0"),
+                           (["--val-scenario", "grid2x2"], "other cities than --scenario"),
+                           (["--val-scenario", "grid2x3", "--network", "mlp"], "--val-scenario needs --network gcn"),
+                           (["--val-scenario", "no_such_city"], "no_such_city")):
+        assert train.main(["--scenario", "grid2x2", "--steps", "4", "--episodes", "8", *extra,
+                           "--out", str(tmp_path / "bad")]) == 2
+        assert message in capsys.readouterr().err

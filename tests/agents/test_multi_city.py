@@ -90,25 +90,3 @@ def test_cities_of_different_episode_lengths_are_not_stacked():
     with pytest.raises(ScenarioError, match="different episode lengths"):
         stack([A, grid_city(2, 2, steps=5)])
 
-
-@pytest.mark.slow
-def test_held_out_validation_cities_join_the_score_but_not_the_training(tmp_path, capsys):
-    out = tmp_path / "held_out"
-    base = ["--steps", "4", "--episodes", "8", "--batch", "2", "--updates-per-call", "2", "--eval-episodes", "2",
-            "--val-episodes", "2", "--no-progress"]
-    assert train.main(["--scenario", "grid2x2", "--val-scenario", "grid2x3", *base, "--out", str(out)]) == 0
-    val = _rows(out / "validation.csv")
-    for r in val:  # the score is the mean of the gains on the city trained on and on the held-out one
-        assert float(r["gain_vs_ed_pct"]) == pytest.approx(
-            (float(r["gain_vs_ed_pct:grid2x2"]) + float(r["gain_vs_ed_pct:grid2x3"])) / 2, abs=0.02)
-    summary = json.loads((out / "summary.json").read_text())
-    assert summary["cities"] == ["grid2x2"] and "by_city" not in summary["final_eval"]  # trained and evaluated on one
-    assert summary["config"]["validation"]["scenarios"] == ["grid2x3"]
-    assert sorted(summary["validation"]["ed"]) == ["grid2x2", "grid2x3"]
-    capsys.readouterr()
-    for extra, message in ((["--scenario", "grid2x2", "--val-scenario", "grid2x2"], "other cities than --scenario"),
-                           (["--scenario", "grid2x2", "--val-scenario", "grid2x3", "--network", "mlp"],
-                            "--val-scenario needs --network gcn"),
-                           (["--scenario", "grid2x2", "--val-scenario", "no_such_city"], "no_such_city")):
-        assert train.main([*extra, *base, "--out", str(tmp_path / "bad")]) == 2
-        assert message in capsys.readouterr().err
