@@ -75,7 +75,7 @@ def rule_sets(meta: dict, sets: list[str]) -> dict[str, list[str]]:
         rules["reweighted"] = [s for s in sets if s not in held_out]
     if held_out:
         rules["held_out"] = held_out
-    if len(sets) > len(trained):
+    if all(sorted(sets) != sorted(chosen) for chosen in rules.values()):
         rules["all"] = sets
     return rules
 
