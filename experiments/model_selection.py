@@ -187,7 +187,12 @@ def main() -> None:
                      f"{spread(np.array(row['target_gain_pct']))} | "
                      + (f"{row['vs_target_trained_pct']:+.2f}% | " if reference is not None else "")
                      + (f"{row['rank_correlation']:+.2f} |" if "rank_correlation" in row else "- |"))
-    lines += ["", f"Validation sets: {', '.join(per_seed[0]['validation']) or 'the city trained on'}.", "",
+    a2c, validation = meta["a2c"], meta["validation"]
+    lines += ["", f"The run: {summary['episodes']:,} episodes per seed on {trained}, features "
+              f"`{meta['env']['features']}`, returns `{a2c['returns']}`, demand spread {a2c['demand_spread']:g}; "
+              "validated every "
+              f"{validation['every']} updates on {validation['episodes']} demand seeds per set. Validation sets: "
+              f"{', '.join(per_seed[0]['validation']) or 'the city trained on'}.", "",
               f"Runtime {runtime / 60:.1f} min on the 2-core CPU machine (`python experiments/model_selection.py "
               f"--run {args.run} --target {args.target}"
               + (f" --target-run {args.target_run}" if args.target_run else "") + "`)."]
