@@ -136,7 +136,8 @@ def main() -> None:
         scores[rule] = [np.mean([s["validation"][v] for v in sets], 0) for s in per_seed]
     reference = None
     if args.target_run is not None:
-        got = evaluate_on(args.target, {"target": args.target_run}, len(seed_dirs), args.data_dir,
+        seeds = len(list(args.target_run.glob("seed_*")))  # as many as that run has
+        got = evaluate_on(args.target, {"target": args.target_run}, seeds, args.data_dir,
                           args.run / f"target_run_on_{args.target}.json")
         reference = float(gain(got["target"], got["ed"]).mean())
 
