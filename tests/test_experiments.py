@@ -224,8 +224,11 @@ def test_model_selection_rules_pick_their_best_validation_and_the_target_bounds_
                        "--val-episodes", "2", "--no-progress", "--keep-validated", "--val-demand-spread", "1",
                        "--val-scenario", "grid3x2", "--out", str(run)]) == 0
     module = _import_experiment(monkeypatch, "model_selection")
+    reference = tmp_path / "reference"  # "policies trained on the target": here one seed, fewer than the run's
+    reference.mkdir()
+    (reference / "seed_0").symlink_to(run / "seed_0")
     monkeypatch.setattr(sys, "argv", ["model_selection.py", "--run", str(run), "--target", "grid3x3",
-                                      "--results-dir", str(tmp_path)])
+                                      "--target-run", str(reference), "--results-dir", str(tmp_path)])
     module.main()
     out = json.loads((tmp_path / "model_selection_run_on_grid3x3.json").read_text())
     rules, seeds = out["rules"], out["per_seed"]
@@ -242,11 +245,15 @@ def test_model_selection_rules_pick_their_best_validation_and_the_target_bounds_
     # a kept policy's gain on the target is what evaluate.py gives it, on the same demand seeds
     capsys.readouterr()
     kept = run / "seed_1" / train.VALIDATED / "checkpoint_4.msgpack"
-    assert evaluate.main(["--scenario", "grid3x3", "--policy", "ed", f"checkpoint:{kept}", "--episodes", "50",
-                          "--batch", "50", "--seed", str(out["seed"]), "--out", str(tmp_path / "e.json")]) == 0
-    ed, policy = (r["reward"]["mean"] for r in json.loads((tmp_path / "e.json").read_text())["results"])
+    assert evaluate.main(["--scenario", "grid3x3", "--policy", "ed", f"checkpoint:{kept}", f"checkpoint:{run}/seed_0",
+                          "--episodes", "50", "--batch", "50", "--seed", str(out["seed"]),
+                          "--out", str(tmp_path / "e.json")]) == 0
+    ed, policy, best = (r["reward"]["mean"] for r in json.loads((tmp_path / "e.json").read_text())["results"])
     assert ed == pytest.approx(out["ed_reward"], rel=1e-6)
     assert seeds[1]["target_gain_pct"][1] == pytest.approx(100 * (policy - ed) / abs(ed), abs=1e-3)
+    assert out["target_trained_gain_pct"] == pytest.approx(100 * (best - ed) / abs(ed), abs=1e-3)
+    assert rules["oracle"]["vs_target_trained_pct"] == pytest.approx(
+        100 * ((1 + rules["oracle"]["mean"] / 100) / (1 + out["target_trained_gain_pct"] / 100) - 1), abs=1e-4)
     # a city the run validated on is no target
     assert "was trained or validated on" in _refused(monkeypatch, capsys, "model_selection", "--run", str(run),
                                                        "--target", "grid3x2")
