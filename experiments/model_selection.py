@@ -39,10 +39,9 @@ from amodjax.agents.a2c import A2C, check_compatible
 from amodjax.cities import load_scenario
 from amodjax.cli.train import VALIDATED, make_rollouts
 from amodjax.core.env import AMoDEnv, EnvConfig
-from amodjax.core.episode import batch_rollout, episode_keys, episode_totals
-from amodjax.policies import equal_distribution
+from amodjax.core.episode import episode_keys
 
-RULES = {  # name -> which validation sets it averages (None: not a validation score)
+RULES = {  # name -> how the tables describe it
     "trained": "the cities trained on, as they are (default)",
     "reweighted": "the cities trained on, as they are and reweighted (`--val-demand-spread`)",
     "held_out": "the held-out validation cities (`--val-scenario`)",
@@ -80,16 +79,23 @@ def rule_sets(meta: dict, sets: list[str]) -> dict[str, list[str]]:
     return rules
 
 
-def target_gains(files: list[Path], target, keys, ed_reward: float) -> np.ndarray:
-    """Gain vs ED (%) on ``target`` of each checkpoint in ``files`` (one run's: one configuration), in one batch."""
-    meta = checkpoint.load_meta(files[0])
+def on_target(file: Path, target):
+    """``gains(files) -> (K,)``: the gain vs ED (%) on ``target`` of checkpoints of ``file``'s run (one
+    configuration), on the zero-shot tables' demand seeds, K policies in one batch; one compilation for all."""
+    meta = checkpoint.load_meta(file)
     env = AMoDEnv(EnvConfig.from_dict(meta["env"]))
-    agent = A2C(check_compatible(meta, env, target, str(files[0])), env)
+    agent = A2C(check_compatible(meta, env, target, str(file)), env)
     template = agent.init(jax.random.key(0), target).params
-    actors = [checkpoint.load_params(f, template)["actor"] for f in files]
-    policies, _ = make_rollouts(agent, env)
-    rewards = policies(jax.tree.map(lambda *x: jnp.stack(x), *actors), keys, target, "mean")["reward"]
-    return gain(np.asarray(rewards).mean(1), ed_reward)
+    policies, ed = make_rollouts(agent, env)
+    keys = episode_keys(EVAL_SEED, EVAL_EPISODES)
+    ed_reward = float(np.asarray(ed(keys, target)["reward"]).mean())
+
+    def gains(files: list[Path]) -> np.ndarray:
+        actors = [checkpoint.load_params(f, template)["actor"] for f in files]
+        rewards = policies(jax.tree.map(lambda *x: jnp.stack(x), *actors), keys, target, "mean")["reward"]
+        return gain(np.asarray(rewards).mean(1), ed_reward)
+
+    return gains, ed_reward
 
 
 def rank_correlation(x: np.ndarray, y: np.ndarray) -> float:
@@ -115,20 +121,14 @@ def main() -> None:
     if args.target in summary["cities"] or args.target in summary["config"]["validation"].get("scenarios", []):
         p.error(f"--target {args.target} was trained or validated on: pick a city the run never saw")
     target = load_scenario(args.target, data_dir=args.data_dir)
-    keys = episode_keys(EVAL_SEED, EVAL_EPISODES)
-    env = AMoDEnv(EnvConfig.from_dict(summary["config"]["env"]))
-    ed = jax.jit(lambda k, sc: episode_totals(batch_rollout(env, equal_distribution, k, sc))["reward"])
-    ed_reward = float(np.asarray(ed(keys, target)).mean())
-
-    per_seed = []
-    for d in seed_dirs:
-        try:
-            updates, val = kept_policies(d)
-        except FileNotFoundError as e:
-            p.error(str(e))
-        files = [d / VALIDATED / f"checkpoint_{u}.msgpack" for u in updates]
-        per_seed.append({"seed": int(d.name.split("_")[1]), "updates": updates, "validation": val,
-                         "target_gain": target_gains(files, target, keys, ed_reward)})
+    try:
+        kept = [(d, *kept_policies(d)) for d in seed_dirs]
+    except FileNotFoundError as e:
+        p.error(str(e))
+    gains, ed_reward = on_target(seed_dirs[0] / VALIDATED / f"checkpoint_{kept[0][1][0]}.msgpack", target)
+    per_seed = [{"seed": int(d.name.split("_")[1]), "updates": updates, "validation": val,
+                 "target_gain": gains([d / VALIDATED / f"checkpoint_{u}.msgpack" for u in updates])}
+                for d, updates, val in kept]
     meta = summary["config"]
     rules = rule_sets(meta, list(per_seed[0]["validation"]))
     scores = {}  # rule -> per seed (updates,) score

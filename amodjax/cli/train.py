@@ -46,7 +46,7 @@ import functools
 import json
 import sys
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import jax
@@ -347,7 +347,7 @@ class Run:
     best: list[dict]
     best_actor: list  # actor parameters (host) of each seed's best validated policy, None before any
     prior_wall: float
-    held_out: list = field(default_factory=list)  # (name, scenario) of the --val-scenario cities
+    held_out: list  # (name, scenario) of the --val-scenario cities
 
     def cities(self) -> list[tuple[str, Scenario]]:
         """(name, scenario) of every city trained on (stacked cities keep their common padding)."""
