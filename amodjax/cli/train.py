@@ -117,8 +117,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     t.add_argument("--faithful", action="store_true",
                    help="the paper's algorithm: batch 1, lr 1e-3, 16000 episodes, none of the default's "
                         "stabilisers (explicit options win)")
-    t.add_argument("--seed", type=seed_arg, nargs="+", default=[0],
-                   help="training seed(s); several seeds train together in one compiled, vmapped run")
+    t.add_argument("--seed", type=seed_arg, nargs="+",
+                   help="training seed(s) (default 0); several seeds train together in one compiled, vmapped run")
     t.add_argument("--seeds", type=int, help="train seeds 0 .. K-1 together (instead of --seed)")
     t.add_argument("--devices", type=int, default=None,
                    help="spread each update's episodes over this many JAX devices (default: all that JAX sees "
@@ -178,7 +178,10 @@ def a2c_config(args: argparse.Namespace, scenario: Scenario) -> A2CConfig:
 
 
 def training_seeds(args: argparse.Namespace) -> list[int]:
-    seeds = list(range(args.seeds)) if args.seeds is not None else list(args.seed)
+    if args.seeds is not None and args.seed is not None:
+        raise ValueError(f"--seed {' '.join(map(str, args.seed))} and --seeds {args.seeds}: give one (--seeds K "
+                         "trains seeds 0 .. K-1)")
+    seeds = list(range(args.seeds)) if args.seeds is not None else list(args.seed or [0])
     if not seeds or (args.seeds is not None and args.seeds < 1):
         raise ValueError("--seeds must be >= 1")
     if len(set(seeds)) != len(seeds):
@@ -380,8 +383,8 @@ def prepare(args: argparse.Namespace) -> Run:
     sharding = training_sharding(args.devices, config.batch)
     if args.out.exists() and not args.out.is_dir():
         raise ValueError(f"--out {args.out} is a file; it must be a directory (new or holding a run)")
-    for name in ("val_episodes", "eval_episodes"):
-        if getattr(args, name) < 1:
+    for name in ("val_episodes", "eval_episodes", "max_updates"):
+        if getattr(args, name) is not None and getattr(args, name) < 1:  # (--max-updates 0 would save nothing)
             raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
     if not np.isfinite(args.val_demand_spread) or args.val_demand_spread < 0:
         raise ValueError(f"--val-demand-spread must be a finite number >= 0, got {args.val_demand_spread}")

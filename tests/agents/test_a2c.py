@@ -322,6 +322,15 @@ def test_validation_interval_must_fit_the_chunks(tmp_path):
                        "--out", str(tmp_path / "x")]) == 2
 
 
+@pytest.mark.parametrize("args, message", [
+    (["--max-updates", "0"], "--max-updates must be >= 1, got 0"),  # it would stop before saving anything
+    (["--seed", "1", "--seeds", "2"], "--seed 1 and --seeds 2: give one"),  # --seed would be dropped silently
+])
+def test_options_that_would_do_nothing_or_be_ignored_are_refused(args, message, tmp_path, capsys):
+    assert train.main(["--scenario", "grid2x2", "--no-progress", *args, "--out", str(tmp_path / "x")]) == 2
+    assert message in capsys.readouterr().err and not (tmp_path / "x").exists()
+
+
 def test_concentration_floor_bounds_the_policy_and_leaves_padding_alone():
     """The default adds min_concentration to every real region's concentration (faithful: nothing)."""
     from amodjax.core.scenario import pad
