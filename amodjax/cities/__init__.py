@@ -66,6 +66,23 @@ def parse_subcity(spec: str, name: str) -> tuple[list[int] | None, int | None]:
     return regions, knn
 
 
+def _synthetic_city(name: str, steps: int | None, beta: float | None, city_seed: int) -> Scenario:
+    """The synthetic city ``name`` (``gridNxM``, ``fieldGxG``, ``metroGxG`` or ``starN``)."""
+    if m := GRID.match(name):
+        overrides = {k: v for k, v in (("steps", steps), ("beta", beta)) if v is not None}
+        return grid_city(int(m[1]), int(m[2]), seed=city_seed, **overrides)
+    if m := FIELD.match(name):
+        if m[2] != m[3]:
+            raise ScenarioError(f"'{name}': a field city is discretised on a square grid ({m[1]}GxG, e.g. {m[1]}8x8)")
+        overrides = {k: v for k, v in (("steps", steps), ("beta", beta)) if v is not None}
+        if m[1] == "metro":
+            overrides["residential"] = METRO_RESIDENTIAL
+        return field_city(int(m[2]), seed=city_seed, **overrides)
+    m = STAR.match(name)
+    overrides = {"steps": steps} if steps is not None else {}
+    return star_to_complete(int(m[1]), seed=city_seed, **overrides)
+
+
 def load_scenario(
     name: str = "grid4x4", *, data_dir: str | Path | None = None, demand_ratio: float | None = None,
     json_hr: int | None = None, json_tstep: int | None = None, beta: float | None = None,
@@ -92,19 +109,10 @@ def load_scenario(
             kind = "grid" if GRID.match(name) else "star" if STAR.match(name) else "field"
             raise ScenarioError(f"{', '.join(given)} (--{given[0].replace('_', '-')}) has no meaning for the synthetic "
                                 f"{kind} city '{name}': it applies to JSON cities and presets")
-    if m := GRID.match(name):
-        overrides = {k: v for k, v in (("steps", steps), ("beta", beta)) if v is not None}
-        return grid_city(int(m[1]), int(m[2]), seed=city_seed, **overrides)
-    if m := FIELD.match(name):
-        if m[2] != m[3]:
-            raise ScenarioError(f"'{name}': a field city is discretised on a square grid ({m[1]}GxG, e.g. {m[1]}8x8)")
-        overrides = {k: v for k, v in (("steps", steps), ("beta", beta)) if v is not None}
-        if m[1] == "metro":
-            overrides["residential"] = METRO_RESIDENTIAL
-        return field_city(int(m[2]), seed=city_seed, **overrides)
-    if m := STAR.match(name):
-        overrides = {"steps": steps} if steps is not None else {}
-        return star_to_complete(int(m[1]), seed=city_seed, **overrides)
+        try:
+            return _synthetic_city(name, steps, beta, city_seed)
+        except ScenarioError as e:  # a builder's own check (a size of 0, a bad --steps): with the city named
+            raise (e if name in str(e) else ScenarioError(f"'{name}': {e}")) from None
     data_dir = default_data_dir() if data_dir is None else Path(data_dir)
     knobs = dict(demand_ratio=demand_ratio, json_hr=json_hr, json_tstep=json_tstep, beta=beta, steps=steps)
     if name in PRESETS:
