@@ -30,10 +30,12 @@ SCENARIO_KNOBS = ("data_dir", "demand_ratio", "json_hr", "json_tstep", "beta", "
 def add_scenario_args(parser: argparse.ArgumentParser) -> None:
     g = parser.add_argument_group("scenario")
     g.add_argument("--scenario", default="grid4x4",
-                   help="built-in synthetic city gridNxM (default grid4x4), starN (star-to-complete) or "
-                        f"fieldGxG (one demand field at granularity G), a preset ({', '.join(sorted(PRESETS))}) "
-                        "read from --data-dir, a path to a reference-format JSON file, or a sub-city of any "
-                        "of them: NAME[REGIONS] (e.g. field8x8[18-21,26-29,34-37,42-45], the inner 4x4) or "
+                   help="built-in synthetic city gridNxM (default grid4x4), starN (star-to-complete), "
+                        "fieldGxG (one demand field at granularity G) or metroGxG (the same with a dense core), "
+                        f"a preset ({', '.join(sorted(PRESETS))}) read from --data-dir, a path to a "
+                        "reference-format JSON file (one not named after a preset also needs --demand-ratio and "
+                        "--json-hr), or a sub-city of any of them: NAME[REGIONS] (e.g. "
+                        "metro8x8[18-21,26-29,34-37,42-45], the inner 4x4) or "
                         "NAME[REGIONS;knn=K] (graph: each region's K nearest by travel time)")
     g.add_argument("--data-dir", type=Path, default=default_data_dir(),
                    help=f"directory holding scenario_<city>.json files for presets (default ${DATA_DIR_ENV} "
@@ -44,7 +46,8 @@ def add_scenario_args(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--beta", type=float, help="operating cost per vehicle-minute ($)")
     g.add_argument("--steps", type=int, help="episode length T in steps")
     g.add_argument("--city-seed", type=seed_arg, default=0, help="seed of the synthetic city's prices/demand jitter")
-    e = parser.add_argument_group("environment (evaluating a checkpoint, options left out are the checkpoint's)")
+    e = parser.add_argument_group("environment (evaluating a checkpoint, these options left out are the "
+                                  "checkpoint's; the scenario options, --steps included, are not)")
     e.add_argument("--solver", choices=solvers.available(), default=None,
                    help=f"rebalancing solver backend (default {EnvConfig().solver.backend})")
     e.add_argument("--matching-objective", choices=MATCHING_OBJECTIVES, default=None,
