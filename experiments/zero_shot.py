@@ -2,7 +2,7 @@
 
     python experiments/zero_shot.py [--seeds 3] [--episodes 16000] [--data-dir ../shared/data]
                                     [--features paper scale_free] [--pairs A:B ...] [--returns batch|ed]
-                                    [--demand-spread S] [--report-only | --reuse]
+                                    [--demand-spread S] [--val-demand-spread S] [--report-only | --reuse]
 
 For each pair of cities (both directions; default: nyc_brooklyn <-> shenzhen_downtown_west, two
 real cities, and the NYC 4x4 stand-in <-> grid4x4, a reconstruction and a synthetic city), A2C-GNN is trained
@@ -25,7 +25,9 @@ over each update's batch, or with ED's rewards on the same demand subtracted fir
 ``_returns_<choice>`` to the name (give it another ``--runs`` too).  ``--demand-spread S`` trains the
 transferred policies on their city's demand reweighted at random, episode by episode (``train.py
 --demand-spread``, :mod:`amodjax.core.augment`), in ``<city>__demand_spread_<S>``, beside the target-trained
-ones, which train on the city as it is, and appends ``_demand_spread_<S>`` to the name.
+ones, which train on the city as it is, and appends ``_demand_spread_<S>`` to the name; ``--val-demand-spread S``
+has the transferred policies also validate on their city reweighted and keep the best checkpoint by the mean over both
+(``train.py --val-demand-spread``), and appends ``_val_spread_<S>``.
 Training runs go to ``runs/zero_shot/<features>/<city>``, shared by every pair a city is in (a run of
 other pairs retrains it, deterministically: the same checkpoints on the same machine and devices);
 the evaluations to ``runs/zero_shot/<features>/on_<target>__<a>-<b>.json``.  ``--report-only``
@@ -57,63 +59,73 @@ REAL_CITIES = ("chicago", "nyc_brooklyn", "nyc_man_north", "nyc_man_south", "rom
                "shenzhen_baoan", "shenzhen_downtown_east", "shenzhen_downtown_west", "washington_dc")
 FEATURES = ["paper", "scale_free"]  # both node-feature choices, by default
 DEFAULTS = {"seeds": 3, "episodes": 16_000, "features": FEATURES, "pairs": PAIRS,  # as typed when left out
-            "returns": "episode", "demand_spread": 0.0}
+            "returns": "episode", "demand_spread": 0.0, "val_demand_spread": 0.0}
 EVAL_SEED, EVAL_EPISODES = 1_000_000, 50  # train.py's held-out evaluation demand seeds
 RETURNS_TEXT = {"episode": "within each episode", "batch": "over each update's batch",
                 "ed": "over each update's batch, of the rewards minus ED's on the same demand"}
 WITHIN_PCT = 3.0  # issue 9: zero-shot within 3% of the policy trained on the target
 
 
-def budget_difference(out: Path, episodes: int, returns: str = "episode", demand_spread: float = 0.0) -> str | None:
+def budget_difference(out: Path, episodes: int, returns: str = "episode", demand_spread: float = 0.0,
+                      val_spread: float = 0.0) -> str | None:
     """What differs between the run in ``out`` and one of ``episodes`` per seed whose returns were standardised
-    as ``returns`` says and whose demand was reweighted with ``demand_spread`` (``train.py --returns`` and
-    ``--demand-spread``, in its seeds' configuration; runs from before an option have its default); None if
-    nothing does."""
+    as ``returns`` says, whose demand was reweighted with ``demand_spread`` and whose validation also reweighted
+    it with ``val_spread`` (``train.py --returns``, ``--demand-spread`` and ``--val-demand-spread``, in its seeds'
+    configuration; runs from before an option have its default); None if nothing does."""
     if not (out / "summary.json").exists():
         return f"{out} holds no finished run"
     trained = json.loads((out / "summary.json").read_text())["episodes"]
     if trained != episodes:
         return f"{out} was trained for {trained} episodes, not the {episodes} this report would say"
     for seed in sorted(out.glob("seed_*/summary.json")):
-        a2c = json.loads(seed.read_text())["config"]["a2c"]
+        config = json.loads(seed.read_text())["config"]
+        a2c = config["a2c"]
         if (used := a2c.get("returns", "episode")) != returns:
             return f"{seed.parent} standardised its returns by {used!r}, not {returns!r}"
         if (used := a2c.get("demand_spread", 0.0)) != demand_spread:
             return f"{seed.parent} was trained with a demand spread of {used:g}, not {demand_spread:g}"
+        if (used := config.get("validation", {}).get("demand_spread", 0.0)) != val_spread:
+            return f"{seed.parent} validated with a demand spread of {used:g}, not {val_spread:g}"
     return None
 
 
-def check_budget(out: Path, episodes: int, returns: str = "episode", demand_spread: float = 0.0) -> Path:
+def check_budget(out: Path, episodes: int, returns: str = "episode", demand_spread: float = 0.0,
+                 val_spread: float = 0.0) -> Path:
     """``out`` if its run is of this budget and these options (:func:`budget_difference`); SystemExit naming the
     difference if not, so that ``--report-only`` never reports runs of another budget or objective under this
     one's."""
-    if difference := budget_difference(out, episodes, returns, demand_spread):
+    if difference := budget_difference(out, episodes, returns, demand_spread, val_spread):
         raise SystemExit(f"{difference}: re-train it (run without --report-only) or pass its options")
     return out
 
 
-def check_demand_spread(parser: argparse.ArgumentParser, demand_spread: float) -> None:
-    """``--demand-spread``: finite and >= 0, or the parser's error (exit status 2)."""
+def check_demand_spread(parser: argparse.ArgumentParser, demand_spread: float, option: str = "--demand-spread") -> None:
+    """``--demand-spread`` (or ``option``): finite and >= 0, or the parser's error (exit status 2)."""
     if not 0 <= demand_spread < float("inf"):
-        parser.error(f"--demand-spread must be finite and >= 0, got {demand_spread}")
+        parser.error(f"{option} must be finite and >= 0, got {demand_spread}")
 
 
-def spread_tag(demand_spread: float) -> str:
-    """``_demand_spread_<s>`` for runs and results of policies trained on reweighted demand ("" for none)."""
-    return f"_demand_spread_{demand_spread:g}" if demand_spread else ""
+def spread_tag(demand_spread: float, val_spread: float = 0.0) -> str:
+    """``_demand_spread_<s>`` for runs and results of policies trained on reweighted demand, then ``_val_spread_<v>``
+    for those also validated on it ("" for neither)."""
+    return (f"_demand_spread_{demand_spread:g}" if demand_spread else "") + (f"_val_spread_{val_spread:g}"
+                                                                             if val_spread else "")
 
 
-def train_city(city: str, features: str, args, runs: Path, demand_spread: float = 0.0) -> Path:
-    """``city``'s run (``--demand-spread``: on its reweighted demand): trained now, or, with ``--report-only``
-    or ``--reuse`` and a finished run of the same budget and options in ``runs``, that one."""
-    tag = spread_tag(demand_spread)
-    out = runs / features / (f"{city}_{tag}" if tag else city)  # <city>__demand_spread_<s>
+def train_city(city: str, features: str, args, runs: Path, demand_spread: float = 0.0,
+               val_spread: float = 0.0) -> Path:
+    """``city``'s run (``--demand-spread``: on its reweighted demand; ``--val-demand-spread``: validated on it too):
+    trained now, or, with ``--report-only`` or ``--reuse`` and a finished run of the same budget and options in
+    ``runs``, that one."""
+    tag = spread_tag(demand_spread, val_spread)
+    out = runs / features / (f"{city}_{tag}" if tag else city)  # <city>__demand_spread_<s>[_val_spread_<v>]
     if args.report_only:
-        return check_budget(out, args.episodes, args.returns, demand_spread)
-    if args.reuse and budget_difference(out, args.episodes, args.returns, demand_spread) is None:
+        return check_budget(out, args.episodes, args.returns, demand_spread, val_spread)
+    if args.reuse and budget_difference(out, args.episodes, args.returns, demand_spread, val_spread) is None:
         return out
     rc = train.main(["--scenario", city, "--data-dir", str(args.data_dir), "--features", features,
                      "--returns", args.returns, "--demand-spread", str(demand_spread),
+                     "--val-demand-spread", str(val_spread),
                      "--episodes", str(args.episodes), "--seeds", str(args.seeds),
                      "--out", str(out), "--overwrite", "--no-progress"])
     if rc != 0:
@@ -180,22 +192,27 @@ def command_options(args, defaults: dict) -> str:
     return options
 
 
-def results_name(pairs, returns: str = "episode", demand_spread: float = 0.0) -> str:
+def results_name(pairs, returns: str = "episode", demand_spread: float = 0.0, val_spread: float = 0.0) -> str:
     """``zero_shot`` for the default pairs, else ``zero_shot_<a>-<b>[__<c>-<d>...]`` (pairs in the given order);
     ``_returns_<returns>`` appended when the returns are not standardised per episode, as the reference's, and
-    ``_demand_spread_<s>`` when the transferred policies trained on reweighted demand."""
+    ``_demand_spread_<s>`` when the transferred policies trained on reweighted demand (``_val_spread_<v>``: and
+    validated on it)."""
     name = "zero_shot" if list(pairs) == PAIRS else "zero_shot_" + "__".join(f"{a}-{b}" for a, b in pairs)
     name = name if returns == DEFAULTS["returns"] else f"{name}_returns_{returns}"
-    return name + spread_tag(demand_spread)
+    return name + spread_tag(demand_spread, val_spread)
 
 
-def spread_text(demand_spread: float) -> str:
-    """How the transferred policies were trained, for a table's caption."""
-    if not demand_spread:
-        return ""
-    return (f"the transferred policies trained on their training demand reweighted at random, episode by episode "
-            f"(`train.py --demand-spread {demand_spread:g}`: random origin and destination factors, log-normal with "
-            f"sd {demand_spread:g}), the target-trained ones on the city as it is; ")
+def spread_text(demand_spread: float, val_spread: float = 0.0) -> str:
+    """How the transferred policies were trained and validated, for a table's caption."""
+    text = ""
+    if demand_spread:
+        text = (f"the transferred policies trained on their training demand reweighted at random, episode by episode "
+                f"(`train.py --demand-spread {demand_spread:g}`: random origin and destination factors, log-normal "
+                f"with sd {demand_spread:g}), the target-trained ones on the city as it is; ")
+    if val_spread:
+        text += (f"the transferred policies' checkpoint kept by the mean validation gain over their city as it is and "
+                 f"reweighted (`train.py --val-demand-spread {val_spread:g}`); ")
+    return text
 
 
 def runtime_line(runtime_s: float, train_s: float, command: str, report_only: bool, reused: bool = False) -> str:
@@ -253,6 +270,9 @@ def main() -> None:
                    help="train the transferred policies on their city's demand reweighted at random (train.py "
                         "--demand-spread); the target-trained ones stay trained on the city as it is (default 0: "
                         "every policy on its city as it is)")
+    p.add_argument("--val-demand-spread", type=float, default=DEFAULTS["val_demand_spread"],
+                   help="the transferred policies also validate on their city reweighted with this spread and keep "
+                        "the checkpoint with the best mean gain over both (train.py --val-demand-spread; default 0)")
     p.add_argument("--runs", type=Path, default=ROOT / "runs" / "zero_shot")
     p.add_argument("--report-only", action="store_true", help="evaluate the runs already in --runs")
     p.add_argument("--reuse", action="store_true",
@@ -260,6 +280,7 @@ def main() -> None:
                         "them (training is deterministic on one machine and number of devices)")
     args = p.parse_args()
     check_demand_spread(p, args.demand_spread)
+    check_demand_spread(p, args.val_demand_spread, "--val-demand-spread")
     pairs = [tuple(pair) for pair in args.pairs]
     if repeated := repeated_pairs(pairs):
         p.error(f"--pairs {' '.join(repeated)}: a pair already given (each pair runs both ways)")
@@ -270,19 +291,20 @@ def main() -> None:
         p.error(f"--pairs: {e}")
     reuse_compilations(args.runs)
     t0 = time.perf_counter()
-    rows, records, trained_runs = [], [], {}  # (features, city, spread) -> run directory: trained once
+    transferred = (args.demand_spread, args.val_demand_spread)  # how the transferred policies train and validate
+    tag = spread_tag(*transferred)
+    rows, records, trained_runs = [], [], {}  # (features, city, spreads) -> run directory: trained once
     for features in args.features:
         for a, b in pairs:
             for city in (a, b):
-                for demand_spread in dict.fromkeys((0.0, args.demand_spread)):  # target-trained, transferred
-                    if (features, city, demand_spread) not in trained_runs:
-                        trained_runs[features, city, demand_spread] = train_city(city, features, args, args.runs,
-                                                                                 demand_spread)
+                for spreads in dict.fromkeys(((0.0, 0.0), transferred)):  # target-trained, transferred
+                    if (features, city, spreads) not in trained_runs:
+                        trained_runs[features, city, spreads] = train_city(city, features, args, args.runs, *spreads)
             for source, target in ((a, b), (b, a)):
-                runs = {source: trained_runs[features, source, args.demand_spread],
-                        target: trained_runs[features, target, 0.0]}
+                runs = {source: trained_runs[features, source, transferred],
+                        target: trained_runs[features, target, (0.0, 0.0)]}
                 r = evaluate_on(target, runs, args.seeds, args.data_dir,
-                                args.runs / features / f"on_{target}__{a}-{b}{spread_tag(args.demand_spread)}.json")
+                                args.runs / features / f"on_{target}__{a}-{b}{tag}.json")
                 transferred, trained = gain(r[source], r["ed"]), gain(r[target], r["ed"])
                 vs_target = float(100 * (np.mean(r[source]) - np.mean(r[target])) / abs(np.mean(r[target])))
                 # issue 9: above ED on every pair; within 3% of the target-trained policy between two real cities
@@ -303,7 +325,7 @@ def main() -> None:
     command = "python experiments/zero_shot.py" + command_options(args, DEFAULTS)
     table = "\n".join([
         f"Zero-shot transfer of A2C-GNN ({args.seeds} training seeds x {args.episodes} episodes per city, returns "
-        f"standardised {RETURNS_TEXT[args.returns]}; {spread_text(args.demand_spread)}"
+        f"standardised {RETURNS_TEXT[args.returns]}; {spread_text(*transferred)}"
         f"{EVAL_EPISODES} held-out demand seeds, paired; reward gain vs ED, mean ± std over seeds).",
         "",
         "| features | trained on -> run on | transferred vs ED | trained on the target vs ED | "
@@ -315,10 +337,11 @@ def main() -> None:
         *profile_lines(profiles), "", runtime_line(runtime, train_s, command, args.report_only, args.reuse), ""])
     print("\n" + table)
     RESULTS.mkdir(parents=True, exist_ok=True)
-    name = results_name(pairs, args.returns, args.demand_spread)
+    name = results_name(pairs, args.returns, *transferred)
     (RESULTS / f"{name}.md").write_text(table)
     (RESULTS / f"{name}.json").write_text(json.dumps({"seeds": args.seeds, "episodes": args.episodes,
                                                       "returns": args.returns, "demand_spread": args.demand_spread,
+                                                      "val_demand_spread": args.val_demand_spread,
                                                       "report_only": args.report_only, "runtime_s": runtime,
                                                       "train_s": train_s, "results": records,
                                                       "demand_profiles": profiles}, indent=2))

@@ -57,6 +57,8 @@ def test_zero_shot_refuses_a_pair_that_is_not_two_cities(pair, monkeypatch, caps
 def test_zero_shot_refuses_a_negative_demand_spread(monkeypatch, capsys):
     err = _refused(monkeypatch, capsys, "zero_shot", "--demand-spread", "-1")
     assert "--demand-spread must be finite and >= 0, got -1.0" in err
+    err = _refused(monkeypatch, capsys, "zero_shot", "--val-demand-spread", "nan")
+    assert "--val-demand-spread must be finite and >= 0, got nan" in err
 
 
 def test_leave_one_out_refuses_to_leave_out_a_city_it_does_not_train_on(monkeypatch, capsys):
@@ -162,6 +164,8 @@ def test_zero_shot_names_its_results_and_refuses_a_repeated_pair(monkeypatch):
     assert (zero_shot.results_name([("nyc_brooklyn", "chicago")], "ed", 1.5)
             == "zero_shot_nyc_brooklyn-chicago_returns_ed_demand_spread_1.5")
     assert zero_shot.results_name(zero_shot.PAIRS, "episode", 0.0) == "zero_shot"
+    assert (zero_shot.results_name([("nyc_brooklyn", "chicago")], "ed", 1.0, 1.0)
+            == "zero_shot_nyc_brooklyn-chicago_returns_ed_demand_spread_1_val_spread_1")
     from amodjax.agents.a2c import RETURNS
 
     assert set(zero_shot.RETURNS_TEXT) == set(RETURNS)  # every --returns choice has its words in the tables
@@ -199,6 +203,12 @@ def test_a_report_only_run_refuses_runs_of_another_budget_or_returns(monkeypatch
     (tmp_path / "seed_0" / "summary.json").write_text('{"config": {"a2c": {"returns": "ed", "demand_spread": 1.0}}}')
     assert zero_shot.check_budget(tmp_path, 100, "ed", 1.0) == tmp_path
     assert zero_shot.budget_difference(tmp_path, 100, "ed", 1.0) is None
+    with pytest.raises(SystemExit, match="validated with a demand spread of 0, not 1"):
+        zero_shot.check_budget(tmp_path, 100, "ed", 1.0, 1.0)
+    (tmp_path / "seed_0" / "summary.json").write_text(
+        '{"config": {"a2c": {"returns": "ed", "demand_spread": 1.0}, "validation": {"demand_spread": 1.0}}}')
+    assert zero_shot.check_budget(tmp_path, 100, "ed", 1.0, 1.0) == tmp_path
+    assert "validated with a demand spread of 1, not 0" in zero_shot.budget_difference(tmp_path, 100, "ed", 1.0)
     assert "holds no finished run" in zero_shot.budget_difference(tmp_path / "absent", 100)
 
 
