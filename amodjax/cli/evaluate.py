@@ -60,8 +60,8 @@ def parse_args(argv=None) -> argparse.Namespace:
         if action.dest == "scenario":
             action.nargs = "+"
     p.add_argument("--policy", nargs="+", default=["ed"], type=policy_name,
-                   help=f"one or more of {', '.join(registry.names())}, checkpoint:PATH (a train.py run "
-                        "directory or checkpoint file); mpc:H sets the MPC horizon")
+                   help=f"one or more of {', '.join(n for n in registry.names() if n != 'checkpoint')}, "
+                        "checkpoint:PATH (a train.py run directory or checkpoint file); mpc:H sets the MPC horizon")
     p.add_argument("--action", choices=ACTION_MODES, default="mean",
                    help="for checkpoint policies: Dirichlet mean (default) or sampled actions (the reference)")
     p.add_argument("--episodes", type=positive_int, default=100, help="episodes (= demand seeds) per policy")
