@@ -291,17 +291,17 @@ def main() -> None:
         p.error(f"--pairs: {e}")
     reuse_compilations(args.runs)
     t0 = time.perf_counter()
-    transferred = (args.demand_spread, args.val_demand_spread)  # how the transferred policies train and validate
-    tag = spread_tag(*transferred)
+    transfer = (args.demand_spread, args.val_demand_spread)  # how the transferred policies train and validate
+    tag = spread_tag(*transfer)
     rows, records, trained_runs = [], [], {}  # (features, city, spreads) -> run directory: trained once
     for features in args.features:
         for a, b in pairs:
             for city in (a, b):
-                for spreads in dict.fromkeys(((0.0, 0.0), transferred)):  # target-trained, transferred
+                for spreads in dict.fromkeys(((0.0, 0.0), transfer)):  # target-trained, transferred
                     if (features, city, spreads) not in trained_runs:
                         trained_runs[features, city, spreads] = train_city(city, features, args, args.runs, *spreads)
             for source, target in ((a, b), (b, a)):
-                runs = {source: trained_runs[features, source, transferred],
+                runs = {source: trained_runs[features, source, transfer],
                         target: trained_runs[features, target, (0.0, 0.0)]}
                 r = evaluate_on(target, runs, args.seeds, args.data_dir,
                                 args.runs / features / f"on_{target}__{a}-{b}{tag}.json")
@@ -325,7 +325,7 @@ def main() -> None:
     command = "python experiments/zero_shot.py" + command_options(args, DEFAULTS)
     table = "\n".join([
         f"Zero-shot transfer of A2C-GNN ({args.seeds} training seeds x {args.episodes} episodes per city, returns "
-        f"standardised {RETURNS_TEXT[args.returns]}; {spread_text(*transferred)}"
+        f"standardised {RETURNS_TEXT[args.returns]}; {spread_text(*transfer)}"
         f"{EVAL_EPISODES} held-out demand seeds, paired; reward gain vs ED, mean ± std over seeds).",
         "",
         "| features | trained on -> run on | transferred vs ED | trained on the target vs ED | "
@@ -337,7 +337,7 @@ def main() -> None:
         *profile_lines(profiles), "", runtime_line(runtime, train_s, command, args.report_only, args.reuse), ""])
     print("\n" + table)
     RESULTS.mkdir(parents=True, exist_ok=True)
-    name = results_name(pairs, args.returns, *transferred)
+    name = results_name(pairs, args.returns, *transfer)
     (RESULTS / f"{name}.md").write_text(table)
     (RESULTS / f"{name}.json").write_text(json.dumps({"seeds": args.seeds, "episodes": args.episodes,
                                                       "returns": args.returns, "demand_spread": args.demand_spread,
