@@ -267,3 +267,45 @@ def test_model_selection_rules_pick_their_best_validation_and_the_target_bounds_
     # a city the run validated on is no target
     assert "was trained or validated on" in _refused(monkeypatch, capsys, "model_selection", "--run", str(run),
                                                        "--target", "grid3x2")
+
+
+def test_zero_shot_pairs_each_transferred_run_with_the_target_trained_one_both_ways(monkeypatch, tmp_path):
+    """``zero_shot.main``'s bookkeeping, the trainings and evaluations replaced: each city trains once as it is and
+    once as the transferred policies do (spread and validation spread), each direction evaluates the source's
+    transferred run beside the target's own, and the table names both spreads."""
+    import json
+
+    zero_shot = _import_experiment(monkeypatch, "zero_shot")
+    trained, evaluated = [], []
+
+    def train_city(city, features, args, runs, demand_spread=0.0, val_spread=0.0):
+        out = runs / features / (city + zero_shot.spread_tag(demand_spread, val_spread))
+        out.mkdir(parents=True)
+        (out / "summary.json").write_text(json.dumps({"wall_s": 60.0}))
+        trained.append(out.name)
+        return out
+
+    def evaluate_on(target, runs, seeds, data_dir, out):
+        evaluated.append((target, {city: run.name for city, run in runs.items()}, out.name))
+        source = next(c for c in runs if c != target)
+        return {"ed": 100.0, source: [102.0, 103.0], target: [104.0, 104.0]}
+
+    monkeypatch.setattr(zero_shot, "train_city", train_city)
+    monkeypatch.setattr(zero_shot, "evaluate_on", evaluate_on)
+    monkeypatch.setattr(zero_shot, "RESULTS", tmp_path / "results")
+    monkeypatch.setattr(sys, "argv", ["zero_shot.py", "--pairs", "grid2x2:grid3x3", "--features", "paper",
+                                      "--seeds", "2", "--demand-spread", "1", "--val-demand-spread", "0.5",
+                                      "--runs", str(tmp_path / "runs")])
+    zero_shot.main()
+    tag = "_demand_spread_1_val_spread_0.5"
+    assert trained == ["grid2x2", "grid2x2" + tag, "grid3x3", "grid3x3" + tag]
+    assert evaluated == [  # (target, {city: its run}, evaluation file): the source's transferred run, the target's own
+        ("grid3x3", {"grid2x2": "grid2x2" + tag, "grid3x3": "grid3x3"}, f"on_grid3x3__grid2x2-grid3x3{tag}.json"),
+        ("grid2x2", {"grid3x3": "grid3x3" + tag, "grid2x2": "grid2x2"}, f"on_grid2x2__grid2x2-grid3x3{tag}.json")]
+    name = f"zero_shot_grid2x2-grid3x3{tag}"
+    result = json.loads((tmp_path / "results" / f"{name}.json").read_text())
+    assert (result["demand_spread"], result["val_demand_spread"]) == (1.0, 0.5)
+    assert [r["transferred_vs_target_pct"] for r in result["results"]] == pytest.approx([-100 * 1.5 / 104] * 2)
+    table = (tmp_path / "results" / f"{name}.md").read_text()
+    assert "`train.py --demand-spread 1`" in table and "`train.py --val-demand-spread 0.5`" in table
+    assert "--demand-spread 1.0 --val-demand-spread 0.5" in table and "(4.0 min training)" in table
