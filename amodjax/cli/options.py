@@ -24,6 +24,15 @@ def seed_arg(text: str) -> int:
     return value
 
 
+def features_arg(text: str) -> str:
+    """An argparse type: a node-feature choice, spelt as the help spells it (``scale-free``) or as the code does."""
+    name = text.replace("-", "_")
+    if name not in FEATURES:
+        spelt = ", ".join(repr(f.replace("_", "-")) for f in FEATURES)
+        raise argparse.ArgumentTypeError(f"invalid choice: {text!r} (choose from {spelt})")
+    return name
+
+
 SCENARIO_KNOBS = ("data_dir", "demand_ratio", "json_hr", "json_tstep", "beta", "steps", "city_seed")
 
 
@@ -52,8 +61,7 @@ def add_scenario_args(parser: argparse.ArgumentParser) -> None:
                    help=f"rebalancing solver backend (default {EnvConfig().solver.backend})")
     e.add_argument("--matching-objective", choices=MATCHING_OBJECTIVES, default=None,
                    help="matching LP objective: price (reference code, the default) or profit (paper)")
-    e.add_argument("--features", choices=FEATURES, default=None, type=lambda text: text.replace("-", "_"),
-                   metavar="{paper,scale-free}",
+    e.add_argument("--features", default=None, type=features_arg, metavar="{paper,scale-free}",
                    help="node features: paper (the reference's, times 0.01; the default) or scale-free (vehicles "
                         "per even share of the fleet, revenue per the city's mean: for policies that move "
                         "between cities)")

@@ -54,6 +54,7 @@ def test_json_scenario_with_reference_knobs(tmp_path, data_dir):
 @pytest.mark.parametrize("args, message", [
     (["--scenario", "atlantis"], "unknown scenario 'atlantis'"),
     (["--scenario", "grid0x3"], "'grid0x3': nlat must be >= 1, got 0"),  # a synthetic city's check, named
+    (["--features", "scale free"], "invalid choice: 'scale free' (choose from 'paper', 'scale-free')"),
     (["--scenario", "nyc_brooklyn", "--data-dir", "/nonexistent"], "none of ['scenario_nyc_brooklyn.json'] found"),
     (["--scenario", "grid2x2", "--episodes", "0"], "must be >= 1"),
     (["--policy", "ed:xyz"], "policy 'ed' takes no argument, got 'ed:xyz'"),
