@@ -150,6 +150,8 @@ def city_arrays(
         hr, a = _fields(rec, ("hour", "acc"), f"{source}: totalAcc[{k}]")
         if a < 0:
             raise ScenarioError(f"{source}: totalAcc[{k}]: negative fleet {a}")
+        if a != int(a):  # a count of vehicles; int(acc / N) would floor a fraction away unsaid
+            raise ScenarioError(f"{source}: totalAcc[{k}]: a fleet is a whole number of vehicles, got {a}")
         if hr == fleet_hour:
             acc = a
     if acc is None:

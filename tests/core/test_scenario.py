@@ -82,6 +82,7 @@ def _broken(doc, mutate):
         (lambda d: d["demand"][1].update(demand="lots"), "demand[1]: field 'demand' must be a number"),
         (lambda d: d["rebTime"][0].update(destination=-1), "rebTime[0]: destination -1 is not a region id"),
         (lambda d: d.update(totalAcc=[{"hour": 19, "acc": 0}]), "0 per region"),
+        (lambda d: d.update(totalAcc=[{"hour": 19, "acc": 1600.5}]), "a whole number of vehicles, got 1600.5"),
         (lambda d: d.update(totalAcc=[{"hour": 3, "acc": 100}]), "no totalAcc record for hour 19"),
         (lambda d: d.update(rebTime=[r for r in d["rebTime"] if not (r["origin"] == 0 and r["destination"] == 1)]),
          "no rebTime record for hour 19, origin 0, destination 1"),
