@@ -108,8 +108,8 @@ def check_demand_spread(parser: argparse.ArgumentParser, demand_spread: float, o
 def spread_tag(demand_spread: float, val_spread: float = 0.0) -> str:
     """``_demand_spread_<s>`` for runs and results of policies trained on reweighted demand, then ``_val_spread_<v>``
     for those also validated on it ("" for neither)."""
-    return (f"_demand_spread_{demand_spread:g}" if demand_spread else "") + (f"_val_spread_{val_spread:g}"
-                                                                             if val_spread else "")
+    train = f"_demand_spread_{demand_spread:g}" if demand_spread else ""
+    return train + (f"_val_spread_{val_spread:g}" if val_spread else "")
 
 
 def train_city(city: str, features: str, args, runs: Path, demand_spread: float = 0.0,

@@ -73,7 +73,7 @@ def _synthetic_city(name: str, steps: int | None, beta: float | None, city_seed:
         return grid_city(int(m[1]), int(m[2]), seed=city_seed, **overrides)
     if m := FIELD.match(name):
         if m[2] != m[3]:
-            raise ScenarioError(f"'{name}': a field city is discretised on a square grid ({m[1]}GxG, e.g. {m[1]}8x8)")
+            raise ScenarioError(f"a field city is discretised on a square grid ({m[1]}GxG, e.g. {m[1]}8x8)")
         overrides = {k: v for k, v in (("steps", steps), ("beta", beta)) if v is not None}
         if m[1] == "metro":
             overrides["residential"] = METRO_RESIDENTIAL
@@ -111,8 +111,8 @@ def load_scenario(
                                 f"{kind} city '{name}': it applies to JSON cities and presets")
         try:
             return _synthetic_city(name, steps, beta, city_seed)
-        except ScenarioError as e:  # a builder's own check (a size of 0, a bad --steps): with the city named
-            raise (e if name in str(e) else ScenarioError(f"'{name}': {e}")) from None
+        except ScenarioError as e:  # the builders' checks (a size of 0, a bad --steps, ...), with the city named
+            raise ScenarioError(f"'{name}': {e}") from None
     data_dir = default_data_dir() if data_dir is None else Path(data_dir)
     knobs = dict(demand_ratio=demand_ratio, json_hr=json_hr, json_tstep=json_tstep, beta=beta, steps=steps)
     if name in PRESETS:
