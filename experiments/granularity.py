@@ -37,6 +37,7 @@ from zero_shot import reuse_compilations, seeds_arg
 
 from amodjax.agents import checkpoint
 from amodjax.cli import evaluate, train
+from amodjax.cli.options import FEATURES_METAVAR, features_arg
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "experiments" / "results"
@@ -119,7 +120,7 @@ def main() -> None:
     p.add_argument("--multi-batch", type=int, default=4, help="episodes per update on 4x4-10x10 (one per city)")
     p.add_argument("--multi-init", nargs="+", choices=["single", "none"], default=["single"],
                    help="4x4-10x10 runs: from the 4x4 policy of the same seed (single) and/or from scratch (none)")
-    p.add_argument("--features", default="scale-free", choices=["paper", "scale-free"])
+    p.add_argument("--features", default="scale_free", type=features_arg, metavar=FEATURES_METAVAR)
     p.add_argument("--granularities", type=int, nargs="+", default=list(range(4, 21, 2)))
     p.add_argument("--mpc-up-to", type=int, default=8, help="run MPC-standard up to this granularity")
     p.add_argument("--runs", type=Path, default=ROOT / "runs" / "granularity")

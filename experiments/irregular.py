@@ -1,6 +1,6 @@
 """Irregular geographies (paper Table IV): A2C-GNN on 16 regions that no grid represents.
 
-    python experiments/irregular.py [--seeds 3] [--episodes 16000] [--features paper scale_free] [--report-only]
+    python experiments/irregular.py [--seeds 3] [--episodes 16000] [--features paper scale-free] [--report-only]
 
 The service area is 16 regions of ``metro8x8`` in two disjoint pieces: a 3x4 downtown (rows
 2-4, columns 2-5) and a 2x2 district in the far corner (rows 6-7, columns 6-7), with the graph
@@ -29,6 +29,8 @@ from service_area import ROOT, sweep, train_run, write_results
 from zero_shot import gain as pct
 from zero_shot import seeds_arg, spread
 
+from amodjax.cli.options import FEATURES_METAVAR, features_arg
+
 CITY = "metro8x8[18-21,26-29,34-37,54-55,62-63;knn=3]"
 
 
@@ -52,7 +54,8 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--seeds", type=seeds_arg, default=3)
     p.add_argument("--episodes", type=int, default=16_000, help="training episodes per seed")
-    p.add_argument("--features", nargs="+", default=["paper", "scale_free"], choices=["paper", "scale_free"])
+    p.add_argument("--features", nargs="+", default=["paper", "scale_free"], type=features_arg,
+                   metavar=FEATURES_METAVAR)
     p.add_argument("--runs", type=Path, default=ROOT / "runs" / "irregular")
     p.add_argument("--pretrained", type=Path, default=ROOT / "runs" / "service_area",
                    help="experiments/service_area.py's runs: their <features>/inner4x4 policies run here unchanged")

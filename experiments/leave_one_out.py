@@ -72,10 +72,11 @@ from zero_shot import gain as pct  # noqa: E402
 
 from amodjax.agents.a2c import RETURNS  # noqa: E402
 from amodjax.cli import train  # noqa: E402
+from amodjax.cli.options import FEATURES_METAVAR, features_arg  # noqa: E402
 from amodjax.core.scenario import ScenarioError  # noqa: E402
 
 LEFT_OUT = ("nyc_brooklyn", "shenzhen_downtown_west", "chicago", "rome")  # see the docstring: the budget
-DEFAULTS = {"seeds": 3, "episodes": 32_000, "batch": 4, "target_episodes": 16_000, "features": "scale-free",
+DEFAULTS = {"seeds": 3, "episodes": 32_000, "batch": 4, "target_episodes": 16_000, "features": "scale_free",
             "returns": "episode", "demand_spread": 0.0, "cities": list(REAL_CITIES), "left_out": list(LEFT_OUT)}
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -182,7 +183,7 @@ def main() -> None:
                    help="episodes per update, nine-city runs (divides --episodes)")
     p.add_argument("--target-episodes", type=int, default=DEFAULTS["target_episodes"],
                    help="training episodes per seed, one-city runs")
-    p.add_argument("--features", default=DEFAULTS["features"], choices=["paper", "scale-free"])
+    p.add_argument("--features", default=DEFAULTS["features"], type=features_arg, metavar=FEATURES_METAVAR)
     p.add_argument("--returns", default=DEFAULTS["returns"], choices=RETURNS,
                    help="how both policies standardise their returns (train.py --returns; default: within each "
                         "episode, as the reference)")

@@ -1,7 +1,7 @@
 """Service-area expansion (paper Table III): a GCN policy trained on the inner 4x4 of an 8x8 city, run on all 8x8.
 
     python experiments/service_area.py [--seeds 3] [--episodes 16000] [--full-episodes 12000]
-                                       [--features paper scale_free] [--report-only]
+                                       [--features paper scale-free] [--report-only]
 
 The city is ``metro8x8`` (:mod:`amodjax.cities.field` with the homes near the centre): a dense
 core, whose inner 4x4 regions (``metro8x8[18-21,26-29,34-37,42-45]``, the induced sub-city: trips
@@ -36,6 +36,7 @@ from zero_shot import EVAL_EPISODES, EVAL_SEED, WITHIN_PCT, reuse_compilations, 
 from zero_shot import gain as pct
 
 from amodjax.cli import evaluate, train
+from amodjax.cli.options import FEATURES_METAVAR, features_arg
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "experiments" / "results"
@@ -113,7 +114,8 @@ def main() -> None:
     p.add_argument("--seeds", type=seeds_arg, default=3)
     p.add_argument("--episodes", type=int, default=16_000, help="training episodes per seed on the inner 4x4")
     p.add_argument("--full-episodes", type=int, default=12_000, help="training episodes per seed on the 8x8")
-    p.add_argument("--features", nargs="+", default=["paper", "scale_free"], choices=["paper", "scale_free"])
+    p.add_argument("--features", nargs="+", default=["paper", "scale_free"], type=features_arg,
+                   metavar=FEATURES_METAVAR)
     p.add_argument("--runs", type=Path, default=ROOT / "runs" / "service_area")
     p.add_argument("--report-only", action="store_true", help="evaluate the runs already trained")
     args = p.parse_args()

@@ -1,7 +1,7 @@
 """Inter-city zero-shot transfer (paper Tables I-II, last row): a GCN policy trained on one city, run on another.
 
     python experiments/zero_shot.py [--seeds 3] [--episodes 16000] [--data-dir ../shared/data]
-                                    [--features paper scale_free] [--pairs A:B ...] [--returns batch|ed]
+                                    [--features paper scale-free] [--pairs A:B ...] [--returns batch|ed]
                                     [--demand-spread S] [--val-demand-spread S] [--report-only | --reuse]
 
 For each pair of cities (both directions; default: nyc_brooklyn <-> shenzhen_downtown_west, two
@@ -10,7 +10,7 @@ on each city with seeds 0 .. K-1 (``train.py --seeds K``, the default settings) 
 best validated checkpoint is evaluated, unchanged, on the other city: 50 held-out demand seeds
 (train.py's final-evaluation seeds), paired with ED and with the policies trained on that city.
 Both node-feature choices are run (``--features paper``: the reference's absolute counts and
-revenues; ``scale_free``: per fleet share and per mean revenue).
+revenues; ``scale-free``: per fleet share and per mean revenue).
 
 Writes ``experiments/results/zero_shot.md`` and ``.json``: per direction and features, the
 reward gain vs ED of the transferred and of the target-trained policy (mean ± std over seeds),
@@ -49,6 +49,7 @@ import numpy as np
 from amodjax.agents.a2c import RETURNS
 from amodjax.cities import load_scenario
 from amodjax.cli import evaluate, train
+from amodjax.cli.options import FEATURES_METAVAR, features_arg
 from amodjax.core.scenario import ScenarioError, demand_profile
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -259,7 +260,7 @@ def main() -> None:
     p.add_argument("--data-dir", type=Path, default=ROOT.parent / "shared" / "data")
     p.add_argument("--seeds", type=seeds_arg, default=DEFAULTS["seeds"])
     p.add_argument("--episodes", type=int, default=DEFAULTS["episodes"])
-    p.add_argument("--features", nargs="+", default=DEFAULTS["features"], choices=FEATURES)
+    p.add_argument("--features", nargs="+", default=DEFAULTS["features"], type=features_arg, metavar=FEATURES_METAVAR)
     p.add_argument("--pairs", nargs="+", type=pair_arg, default=DEFAULTS["pairs"], metavar="A:B",
                    help="pairs of cities, each run both ways (default: nyc_brooklyn:shenzhen_downtown_west "
                         "nyc4x4:grid4x4)")

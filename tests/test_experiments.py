@@ -49,6 +49,16 @@ def test_one_training_seed_is_refused_with_the_reason(script, monkeypatch, capsy
     assert "--seeds: must be >= 2" in _refused(monkeypatch, capsys, script, "--seeds", "1")
 
 
+@pytest.mark.parametrize("script", ["zero_shot", "leave_one_out", "service_area", "granularity", "irregular"])
+def test_features_are_spelt_either_way_and_an_unknown_one_is_refused(script, monkeypatch, capsys):
+    """``scale-free`` (as train.py's --help spells it) and ``scale_free`` (as the code does) name the same
+    features in every script; the refusal that follows shows they were accepted."""
+    for spelt in ("scale-free", "scale_free"):
+        assert "--seeds: must be >= 2" in _refused(monkeypatch, capsys, script, "--features", spelt, "--seeds", "1")
+    err = _refused(monkeypatch, capsys, script, "--features", "foo")
+    assert "invalid choice: 'foo' (choose from 'paper', 'scale-free')" in err
+
+
 @pytest.mark.parametrize("pair", ["nyc_brooklyn", "nyc_brooklyn:", "chicago:chicago"])
 def test_zero_shot_refuses_a_pair_that_is_not_two_cities(pair, monkeypatch, capsys):
     assert "write a pair of two different cities as A:B" in _refused(monkeypatch, capsys, "zero_shot", "--pairs", pair)

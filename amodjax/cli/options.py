@@ -24,6 +24,9 @@ def seed_arg(text: str) -> int:
     return value
 
 
+FEATURES_METAVAR = "{" + ",".join(f.replace("_", "-") for f in FEATURES) + "}"  # as --help spells them
+
+
 def features_arg(text: str) -> str:
     """An argparse type: a node-feature choice, spelt as the help spells it (``scale-free``) or as the code does."""
     name = text.replace("-", "_")
@@ -61,7 +64,7 @@ def add_scenario_args(parser: argparse.ArgumentParser) -> None:
                    help=f"rebalancing solver backend (default {EnvConfig().solver.backend})")
     e.add_argument("--matching-objective", choices=MATCHING_OBJECTIVES, default=None,
                    help="matching LP objective: price (reference code, the default) or profit (paper)")
-    e.add_argument("--features", default=None, type=features_arg, metavar="{paper,scale-free}",
+    e.add_argument("--features", default=None, type=features_arg, metavar=FEATURES_METAVAR,
                    help="node features: paper (the reference's, times 0.01; the default) or scale-free (vehicles "
                         "per even share of the fleet, revenue per the city's mean: for policies that move "
                         "between cities)")
