@@ -68,6 +68,9 @@ def add_scenario_args(parser: argparse.ArgumentParser) -> None:
                    help="node features: paper (the reference's, times 0.01; the default) or scale-free (vehicles "
                         "per even share of the fleet, revenue per the city's mean: for policies that move "
                         "between cities)")
+    e.add_argument("--demand-balance", action=argparse.BooleanOptionalAction, default=None,
+                   help="add to each region's features its expected requests in less out over the look-ahead, "
+                        "scaled as the vehicle counts (default: no; the reference has none)")
     clip = e.add_mutually_exclusive_group()
     clip.add_argument("--no-clip", dest="clip", action="store_const", const=False, default=None,
                       help="do not clip the per-step matching reward at 0 (the reference clips)")
@@ -86,7 +89,7 @@ def scenario_from_args(args: argparse.Namespace, name: str | None = None) -> Sce
 def explicit_env_options(args: argparse.Namespace) -> dict:
     """The environment fields the command line sets, as ``EnvConfig`` keyword arguments."""
     given = {"matching_objective": args.matching_objective, "clip_matching_reward": args.clip,
-             "features": args.features,
+             "features": args.features, "demand_balance": args.demand_balance,
              "solver": None if args.solver is None else RebalancingSolver(backend=args.solver)}
     return {k: v for k, v in given.items() if v is not None}
 

@@ -61,7 +61,7 @@ from amodjax.agents.networks import KINDS
 from amodjax.cli.options import add_scenario_args, env_config_from_args, scenario_from_args, seed_arg
 from amodjax.configs import differences
 from amodjax.core.augment import reweight_demand, with_headroom
-from amodjax.core.env import AMoDEnv
+from amodjax.core.env import AMoDEnv, EnvConfig
 from amodjax.core.episode import ACTION_MODES, batch_rollout, episode_keys, episode_totals
 from amodjax.core.scenario import Scenario, ScenarioError, city, stack
 from amodjax.eval.evaluation import episode_sharding, summarize
@@ -215,7 +215,7 @@ def training_cities(args: argparse.Namespace) -> tuple[list[str], Scenario]:
 
 
 # Environment fields that set what the networks see: a policy only continues in an environment equal in these.
-OBSERVATION_FIELDS = ("features", "lookahead", "feature_scale")
+OBSERVATION_FIELDS = ("features", "demand_balance", "lookahead", "feature_scale")
 
 
 def init_checkpoints(init: Path, seeds: list[int]) -> list[Path]:
@@ -243,7 +243,7 @@ def warm_start(state, paths: list[Path], config: A2CConfig, env: AMoDEnv):
     for i, path in enumerate(paths):
         meta = checkpoint.load_meta(path)
         theirs = {"a2c": {"network": meta.get("a2c", {}).get("network")},
-                  "env": {k: meta.get("env", {}).get(k) for k in OBSERVATION_FIELDS}}
+                  "env": {k: meta.get("env", {}).get(k, getattr(EnvConfig(), k)) for k in OBSERVATION_FIELDS}}
         ours = {"a2c": {"network": config.network}, "env": {k: getattr(env.config, k) for k in OBSERVATION_FIELDS}}
         diff = differences(theirs, ours)
         if diff:

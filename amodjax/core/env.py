@@ -59,6 +59,7 @@ class EnvConfig:
     lookahead: int = 10  # observation look-ahead L (21 features per region for L = 10)
     feature_scale: float = 0.01  # reference scales every feature by 0.01 ("paper" features only)
     features: Features = "paper"  # see observe(); "scale_free" for policies that move between cities
+    demand_balance: bool = False  # observe() adds each region's expected requests in minus out, L steps ahead
     solver: RebalancingSolver = field(default_factory=RebalancingSolver)
 
     def __post_init__(self):
@@ -215,7 +216,10 @@ def observe(state: EnvState, scenario: Scenario, config: EnvConfig) -> jax.Array
 
     Per region i: ``m_i``; for t' = t+1..t+L: ``m_i + arrivals_i(t')`` (vehicles arriving at
     the end of step t', not cumulative, as the reference); for t' = t+1..t+L: expected revenue
-    ``sum_j lambda_ij^t' p_ij^t'`` (rates, not sampled demand).
+    ``sum_j lambda_ij^t' p_ij^t'`` (rates, not sampled demand).  With ``config.demand_balance``
+    (N, 1 + 3L): also, for t' = t+1..t+L, the expected requests that end in i less those that
+    start there, ``sum_j lambda_ji^t' - lambda_ij^t'``, scaled as vehicle counts: where the fleet
+    drifts to unless it is rebalanced, which the revenues (by origin) do not show.
 
     ``config.features == "paper"``: all times ``feature_scale`` (the reference: 0.01), so a
     city of 4,000 vehicles looks ten times a city of 400.  ``"scale_free"``: vehicle counts per
@@ -231,13 +235,25 @@ def observe(state: EnvState, scenario: Scenario, config: EnvConfig) -> jax.Array
     q = jnp.concatenate([q, jnp.zeros((max(lookahead + 1 - q.shape[0], 0), n), real)])[1 : lookahead + 1]
     revenue = jnp.concatenate([scenario.expected_revenue, jnp.zeros((lookahead + 1, n), real)])
     ahead = jax.lax.dynamic_slice_in_dim(revenue, state.t + 1, lookahead)
+    counts = [idle[None], idle[None] + q]  # (1, N), (L, N): vehicles, scaled alike
+    if config.demand_balance:
+        counts.append(net_requests(scenario, state.t, lookahead))
     if config.features == "scale_free":
         regions = scenario.node_mask.sum()
         share = scenario.fleet_size / regions
         mean_revenue = scenario.expected_revenue.sum() / (regions * scenario.expected_revenue.shape[0])
-        idle, q, ahead = idle / share, q / share, ahead / jnp.maximum(mean_revenue, 1e-30)
-    features = jnp.concatenate([idle[None], idle[None] + q, ahead]).T
+        counts, ahead = [c / share for c in counts], ahead / jnp.maximum(mean_revenue, 1e-30)
+    features = jnp.concatenate([*counts[:2], ahead, *counts[2:]]).T
     return features if config.features == "scale_free" else features * config.feature_scale
+
+
+def net_requests(scenario: Scenario, t: jax.Array, lookahead: int) -> jax.Array:
+    """(L, N) expected requests ending in each region less those starting there, at steps t+1..t+L
+    (0 past the rates' horizon)."""
+    steps = t + 1 + jnp.arange(lookahead)
+    horizon = scenario.demand_rate.shape[0]
+    ahead = scenario.demand_rate[jnp.minimum(steps, horizon - 1)]  # (L, N origin, N destination): L N^2, not H N^2
+    return jnp.where((steps < horizon)[:, None], ahead.sum(1) - ahead.sum(2), 0.0)
 
 
 class AMoDEnv:

@@ -74,6 +74,7 @@ def test_a_run_with_a_decaying_learning_rate_starts_one_with_a_constant_rate(tmp
 @pytest.mark.parametrize("extra, message", [
     (["--features", "scale-free"], "env.features: 'paper' vs 'scale_free'"),
     (["--network", "mlp"], "a2c.network: 'gcn' vs 'mlp'"),
+    (["--demand-balance"], "env.demand_balance: False vs True"),
 ])
 def test_a_checkpoint_of_another_network_or_observation_is_refused_naming_the_field(source, tmp_path, capsys,
                                                                                       extra, message):

@@ -262,6 +262,26 @@ def test_scale_free_features_ignore_the_scale_of_fleet_and_prices():
         E.EnvConfig(features="relative")
 
 
+@pytest.mark.parametrize("features", ["paper", "scale_free"])
+def test_demand_balance_adds_each_regions_expected_requests_in_less_out_scaled_as_vehicles(features):
+    """The extra L columns are sum_j rate[t', j, i] - rate[t', i, j] for t' = t+1..t+L (0 past the rates'
+    horizon), scaled as the idle counts; the other columns are the observation without them."""
+    plain, balanced = E.EnvConfig(features=features), E.EnvConfig(features=features, demand_balance=True)
+    lookahead, rate = plain.lookahead, np.asarray(CITY.demand_rate, np.float64)
+    state = E.initial_state(jax.random.key(0), CITY)
+    for t in (0, rate.shape[0] - 3):  # the look-ahead inside the horizon, and past it
+        state = state.replace(t=jnp.int32(t))
+        a, b = np.asarray(E.observe(state, CITY, plain)), np.asarray(E.observe(state, CITY, balanced))
+        assert b.shape == (CITY.num_regions, 1 + 3 * lookahead)
+        np.testing.assert_array_equal(b[:, : 1 + 2 * lookahead], a)
+        scale = a[:, 0] / np.asarray(state.idle)  # the idle counts' scale: 0.01, or 1 per even share
+        expected = np.zeros((lookahead, CITY.num_regions))
+        for k, step in enumerate(range(t + 1, min(t + 1 + lookahead, rate.shape[0]))):
+            expected[k] = rate[step].sum(0) - rate[step].sum(1)
+        np.testing.assert_allclose(b[:, 1 + 2 * lookahead :], (expected * scale).T, rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(b[:, 1 + 2 * lookahead :].sum(0), 0.0, atol=1e-4)  # every request ends somewhere
+
+
 @pytest.mark.parametrize("shape", [(), (1,), (3,), (4, 1)])
 def test_an_action_of_the_wrong_shape_is_rejected_not_broadcast(shape):
     scenario = grid_city(2, 2, steps=3)
