@@ -16,7 +16,8 @@ potentials).  Then each *phase*:
 3. a *maximum flow* from the spare rows to the deficits over the arcs of zero reduced cost
    (forward arcs uncapacitated, backward arcs capacitated by ``x``), found by augmenting
    along shortest paths in hops (Dinic-like): hop labels by a breadth-first search from the
-   deficits; then rounds, each routing flow through a forest on those labels (every row's
+   deficits (on bit-packed arcs: dense, the search made most of the loops' N x N passes);
+   then rounds, each routing flow through a forest on those labels (every row's
    parent the first live column one hop down, every column's the first row one hop down
    over a backward arc; requests summed towards the deficits, capped by the backward arcs,
    grants passed back in index order: a maximum flow within the forest).  A round that moves
@@ -88,25 +89,47 @@ def _distances(rc, has_flow, spare, real, sink):
     return d_row, d_col
 
 
-def _hop_labels(zero_t, has_flow, deficit, spare):
+WORD = 32  # bits per word of a packed boolean matrix
+
+
+def _pack(bits, axis):
+    """Boolean (M, N) -> uint32 words along ``axis``: (W, N) for axis 0, (M, W) for axis 1 (W = ceil(size / 32))."""
+    words = -(-bits.shape[axis] // WORD)
+    pad = [(0, 0), (0, 0)]
+    pad[axis] = (0, words * WORD - bits.shape[axis])
+    bits = jnp.pad(bits, pad).astype(jnp.uint32)
+    shift = jnp.arange(WORD, dtype=jnp.uint32)
+    if axis == 0:
+        return (bits.reshape(words, WORD, -1) << shift[:, None]).sum(1, dtype=jnp.uint32)  # distinct bits: the OR
+    return (bits.reshape(-1, words, WORD) << shift).sum(2, dtype=jnp.uint32)
+
+
+def _hop_labels(zero_rows, has_flow, deficit, spare):
     """Hops (h_row, h_col) (N,) int32 from each node to a column with a deficit, NO_LABEL if none.
 
-    Over the zero-cost graph: forward arcs row -> column where ``zero_t`` (col, row) holds,
-    backward arcs column -> row where ``has_flow`` (row, col).  A breadth-first search from the
-    deficits, stopped once every spare row has its label: the nodes it did not reach lie
-    farther away than all of them, so no shortest path from a spare row passes through them.
+    Over the zero-cost graph: forward arcs row -> column where ``zero_rows`` ((N, W) words: each row's
+    columns, :func:`_pack` of the zero arcs along axis 1) holds, backward arcs column -> row where
+    ``has_flow`` (row, col).  A breadth-first search from the deficits, one layer of rows and one of
+    columns per step, on bits: a layer is N x W word operations, not N x N.  Stopped once every spare
+    row has its label: the nodes it did not reach lie farther away than all of them, so no shortest
+    path from a spare row passes through them.
     """
-    h_col = jnp.where(deficit > 0, 0, NO_LABEL)
+    flow_cols = _pack(has_flow, 0)  # (W, N): each column's rows
 
     def layer(carry):
-        h_row, h_col, _ = carry
-        new_row = jnp.minimum(h_row, jnp.where(zero_t, h_col[:, None], NO_LABEL).min(0) + 1)
-        new_col = jnp.minimum(h_col, jnp.where(has_flow, new_row[:, None], NO_LABEL).min(0) + 1)
-        grew = jnp.any(new_row != h_row) | jnp.any(new_col != h_col)
-        return new_row, new_col, grew & jnp.any((spare > 0) & (new_row >= NO_LABEL))
+        h_row, h_col, front_col, k, _ = carry
+        reached_row = jnp.any(zero_rows & _pack(front_col[None], 1)[0], axis=1)
+        front_row = reached_row & (h_row >= NO_LABEL)
+        h_row = jnp.where(front_row, 2 * k + 1, h_row)
+        reached_col = jnp.any(flow_cols & _pack(front_row[None], 1)[0][:, None], axis=0)
+        front_col = reached_col & (h_col >= NO_LABEL)
+        h_col = jnp.where(front_col, 2 * k + 2, h_col)
+        grew = jnp.any(front_row) | jnp.any(front_col)
+        return h_row, h_col, front_col, k + 1, grew & jnp.any((spare > 0) & (h_row >= NO_LABEL))
 
-    init = (jnp.full(spare.shape, NO_LABEL), h_col, jnp.bool_(True))
-    h_row, h_col, _ = jax.lax.while_loop(lambda c: c[2], layer, init)
+    front = deficit > 0
+    init = (jnp.full(spare.shape, NO_LABEL), jnp.where(front, 0, NO_LABEL), front, jnp.int32(0), jnp.bool_(True))
+    h_row, h_col, *_ = jax.lax.while_loop(lambda c: c[-1], layer, init)
     return h_row, h_col
 
 
@@ -194,8 +217,8 @@ def _level_flow(x, spare, deficit, zero, max_rounds):
     (and the backward arcs of ``x``): rounds of :func:`_augment`, new labels when a round moves
     nothing; done when no spare row reaches a deficit (or after ``max_rounds``: the next phase
     then finds this level again).  Returns the new (x, spare, deficit)."""
-    zero_t = zero.T
-    fresh_labels = lambda x, spare, deficit: _hop_labels(zero_t, x > 0, deficit, spare)  # noqa: E731
+    zero_t, zero_rows = zero.T, _pack(zero, 1)
+    fresh_labels = lambda x, spare, deficit: _hop_labels(zero_rows, x > 0, deficit, spare)  # noqa: E731
 
     def more(c):
         _, spare, deficit, _, _, _, k, go = c

@@ -11,7 +11,7 @@ from test_rebalancing import adversarial_instances, check_feasible, pad, random_
 from amodjax.solvers import flow_cost, sanitize
 from amodjax.solvers.certificate import certify
 from amodjax.solvers.exact import rebalancing_lp
-from amodjax.solvers.primal_dual import primal_dual
+from amodjax.solvers.primal_dual import NO_LABEL, _hop_labels, _pack, primal_dual
 
 _solve = jax.jit(jax.vmap(lambda i, d, t, m: primal_dual(*sanitize(i, d, t, m), 4 * i.shape[0])))
 _certify = jax.jit(jax.vmap(certify))
@@ -137,3 +137,33 @@ def test_each_phase_leaves_no_zero_cost_path_to_a_deficit(n):
             assert not (xs[~np.asarray(zero)] > 0).any()  # flow only on arcs of zero reduced cost
             checked += 1
     assert checked >= idle.shape[0]
+
+
+def _bfs(zero, has_flow, sinks):
+    """Plain breadth-first hops to a sink column: rows -> columns over ``zero``, columns -> rows over ``has_flow``."""
+    n = zero.shape[0]
+    h_row, h_col = np.full(n, NO_LABEL), np.where(sinks, 0, NO_LABEL)
+    for hop in range(1, 2 * n + 2):
+        if hop % 2:  # a row reaches a column labelled hop - 1 over a zero-cost arc
+            h_row = np.where((h_row == NO_LABEL) & (zero & (h_col == hop - 1)[None, :]).any(1), hop, h_row)
+        else:  # a column reaches a row labelled hop - 1 over a backward arc
+            h_col = np.where((h_col == NO_LABEL) & (has_flow & (h_row == hop - 1)[:, None]).any(0), hop, h_col)
+    return h_row, h_col
+
+
+@pytest.mark.parametrize("n", [5, 32, 33, 70])
+def test_hop_labels_on_packed_bits_are_a_breadth_first_search_up_to_the_farthest_spare_row(n):
+    """Every node is labelled as a plain search labels it, up to the farthest spare row's layer (the search stops
+    there); farther nodes may stay unlabelled.  Sizes around a word of 32 bits."""
+    rng = np.random.default_rng(n)
+    for density in (0.03, 0.1, 0.4):
+        zero, has_flow = rng.random((n, n)) < density, rng.random((n, n)) < density
+        sinks, spare = rng.random(n) < 0.2, rng.integers(0, 3, n) * (rng.random(n) < 0.5)
+        h_row, h_col = map(np.asarray, jax.jit(_hop_labels)(_pack(jnp.asarray(zero), 1), jnp.asarray(has_flow),
+                                                           jnp.asarray(sinks.astype(np.int32)), jnp.asarray(spare)))
+        ref_row, ref_col = _bfs(zero, has_flow, sinks)
+        reached = ref_row[(spare > 0) & (ref_row < NO_LABEL)]
+        last = reached.max() + 1 if reached.size and (ref_row[spare > 0] < NO_LABEL).all() else 2 * n + 2
+        for ours, ref in ((h_row, ref_row), (h_col, ref_col)):
+            np.testing.assert_array_equal(ours[ref <= last], ref[ref <= last])
+            assert np.all((ours == ref) | (ours == NO_LABEL))
