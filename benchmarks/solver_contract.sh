@@ -13,8 +13,11 @@ for kind in heavy realistic; do
     for backend in ssp pd; do
       check=32; [ "$1" = 400 ] && check=20
       [ "$1" = 400 ] && [ "$backend" = ssp ] && check=1  # ssp takes ~6 s per N=400 instance
+      # the median of 3 timed runs below N=400, where one takes 20 ms to 10 s (single runs of heavy ssp N=16 took
+      # 25-60 us per instance within minutes on 2026-12-20), one at N=400
+      repeats=3; [ "$1" = 400 ] && repeats=1
       "$PY" benchmarks/bench_rebalancing.py --n "$1" --batch "$2" --backend "$backend" --instances "$kind" \
-        --check "$check" --repeats 1 --json "$out/rebalancing_${backend}_n$1_b$2_${kind}.json" > /dev/null
+        --check "$check" --repeats "$repeats" --json "$out/rebalancing_${backend}_n$1_b$2_${kind}.json" > /dev/null
     done
   done
   # N = 400 objectives against HiGHS on 20 instances (issue 8), pd only
