@@ -17,6 +17,8 @@ checkpoints, the registry), ``agents`` (networks, Dirichlet policy, A2C, checkpo
 
 from __future__ import annotations
 
+import dataclasses
+
 from amodjax import policies, solvers
 from amodjax.cities import available_scenarios, load_scenario
 from amodjax.core.env import AMoDEnv, EnvConfig
@@ -27,7 +29,7 @@ from amodjax.solvers import RebalancingSolver
 
 __version__ = "0.1.0"
 
-ENV_OPTIONS = ("matching_objective", "clip_matching_reward", "arrival_delay", "lookahead", "feature_scale")
+ENV_OPTIONS = tuple(f.name for f in dataclasses.fields(EnvConfig) if f.name != "solver")  # make()'s, by name
 
 
 def make(name: str = "grid4x4", *, solver: str | RebalancingSolver = "auto", **options) -> tuple[AMoDEnv, Scenario]:
@@ -35,9 +37,8 @@ def make(name: str = "grid4x4", *, solver: str | RebalancingSolver = "auto", **o
 
     ``options`` are the scenario's knobs (``data_dir``, ``demand_ratio``, ``json_hr``,
     ``json_tstep``, ``beta``, ``steps``, ``city_seed``; see :func:`amodjax.cities.load_scenario`) and
-    the environment's (``matching_objective``, ``clip_matching_reward``, ``arrival_delay``,
-    ``lookahead``, ``feature_scale``; see :class:`EnvConfig`); ``solver`` is a backend name or a
-    :class:`RebalancingSolver`.
+    the environment's (every field of :class:`EnvConfig` but the solver: ``matching_objective``,
+    ``features``, ``lookahead``, ...); ``solver`` is a backend name or a :class:`RebalancingSolver`.
     """
     env_options = {k: options.pop(k) for k in ENV_OPTIONS if k in options}
     solver = RebalancingSolver(backend=solver) if isinstance(solver, str) else solver

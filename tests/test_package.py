@@ -63,6 +63,8 @@ def test_every_subpackage_imports_first_in_a_fresh_interpreter():
 def test_front_door_makes_rolls_out_and_evaluates():
     env, scenario = amodjax.make("grid2x2", steps=3, solver="ssp", lookahead=4)
     assert env.config.lookahead == 4 and scenario.steps == 3
+    other, _ = amodjax.make("grid2x2", features="scale_free", demand_balance=True)  # every environment field
+    assert (other.config.features, other.config.demand_balance) == ("scale_free", True)
     infos = amodjax.rollout(env, amodjax.policies.equal_distribution, jax.random.key(0), scenario)
     assert infos["reward"].shape == (3,) and np.all(np.asarray(infos["fleet"]) == int(scenario.initial_idle.sum()))
     result = amodjax.evaluate("ed", env, scenario, episodes=3, batch=3, seed=1)
