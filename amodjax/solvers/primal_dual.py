@@ -15,13 +15,12 @@ potentials).  Then each *phase*:
    leads from a spare row to a deficit);
 3. a *maximum flow* from the spare rows to the deficits over the arcs of zero reduced cost
    (forward arcs uncapacitated, backward arcs capacitated by ``x``), found by augmenting
-   along shortest paths in hops (Dinic-like): hop labels by a breadth-first search from the
-   deficits (on bit-packed arcs: dense, the search made most of the loops' N x N passes);
-   then rounds, each routing flow through a forest on those labels (every row's
-   parent the first live column one hop down, every column's the first row one hop down
-   over a backward arc; requests summed towards the deficits, capped by the backward arcs,
-   grants passed back in index order: a maximum flow within the forest).  A round that moves
-   nothing calls for new labels; once no spare row reaches a deficit, the level is done.
+   along shortest paths in hops: rounds, each with hop labels from a breadth-first search from
+   the deficits (on bit-packed arcs: dense, the searches made most of the loops' N x N passes)
+   and flow routed through a forest on them (every row's parent the first column one hop
+   down, every column's the first row one hop down over a backward arc; requests summed
+   towards the deficits, capped by the backward arcs, grants passed back in index order: a
+   maximum flow within the forest).  Once no spare row reaches a deficit, the level is done.
 
 So a phase finishes its cost level: no zero-cost path is left, and the next phase's nearest
 distance is positive.  The number of phases is the number of distinct levels (few with
@@ -188,53 +187,47 @@ def _forest_grants(supply, cap_col, row_parent, col_parent):
 
 
 def _augment(x, spare, deficit, zero_t, h_row, h_col):
-    """One round of flow along a forest on the hop labels: returns the new (x, spare, deficit)."""
+    """One round of flow along a forest on fresh hop labels: returns the new (x, spare, deficit).
+
+    Fresh, every labelled column leads on: a deficit (label 0), or a backward arc to a row one hop down
+    (the search labelled it from one); so is every labelled row, over a zero-cost arc."""
     n = spare.shape[0]
     idx = jnp.arange(n, dtype=jnp.int32)
     down_arc = (x > 0) & (h_row[:, None] == h_col[None, :] - 1)  # (row, col): backward arcs one hop down
     col_parent = jnp.where(down_arc, idx[:, None], n).min(0)
     root = (h_col == 0) & (deficit > 0)
-    live = root | (col_parent < n)  # a column with a way on (labels go stale as arcs saturate)
-    row_parent = jnp.where(zero_t & live[:, None] & (h_col[:, None] == h_row[None, :] - 1), idx[:, None], n).min(0)
+    row_parent = jnp.where(zero_t & (h_col[:, None] == h_row[None, :] - 1), idx[:, None], n).min(0)
     col_linked, row_linked = col_parent < n, row_parent < n
     col_parent, row_parent = jnp.minimum(col_parent, n - 1), jnp.minimum(row_parent, n - 1)
     cap_col = jnp.where(col_linked, x[col_parent, idx], jnp.where(root, deficit, 0))
     supply = jnp.where(row_linked, spare, 0)
-
-    def route():
-        sent_row, sent_col, used = _forest_grants(supply, cap_col, jnp.where(row_linked, row_parent, -1),
-                                                  jnp.where(col_linked, col_parent, -1))
-        new_x = x.at[idx, row_parent].add(jnp.where(row_linked, sent_row, 0))  # forward arcs
-        new_x = new_x.at[col_parent, idx].add(-jnp.where(col_linked, sent_col, 0))  # backward arcs
-        return new_x, spare - used, deficit - jnp.where(col_linked, 0, sent_col)
-
-    # On stale labels no spare row may have a way on any more: then the round ends here.
-    return jax.lax.cond(supply.any(), route, lambda: (x, spare, deficit))
+    sent_row, sent_col, used = _forest_grants(supply, cap_col, jnp.where(row_linked, row_parent, -1),
+                                              jnp.where(col_linked, col_parent, -1))
+    new_x = x.at[idx, row_parent].add(jnp.where(row_linked, sent_row, 0))  # forward arcs
+    new_x = new_x.at[col_parent, idx].add(-jnp.where(col_linked, sent_col, 0))  # backward arcs
+    return new_x, spare - used, deficit - jnp.where(col_linked, 0, sent_col)
 
 
 def _level_flow(x, spare, deficit, zero, max_rounds):
     """A maximum flow from the spare rows to the deficits over the zero-cost arcs ``zero`` (N, N)
-    (and the backward arcs of ``x``): rounds of :func:`_augment`, new labels when a round moves
-    nothing; done when no spare row reaches a deficit (or after ``max_rounds``: the next phase
-    then finds this level again).  Returns the new (x, spare, deficit)."""
+    (and the backward arcs of ``x``): rounds of :func:`_augment`, each on new labels (on bits a search
+    costs less than a round on labels gone stale: 1.1-1.3x, RESULTS.md §1b); done when no spare row
+    reaches a deficit (or after ``max_rounds``: the next phase then finds this level again).  Returns
+    the new (x, spare, deficit)."""
     zero_t, zero_rows = zero.T, _pack(zero, 1)
-    fresh_labels = lambda x, spare, deficit: _hop_labels(zero_rows, x > 0, deficit, spare)  # noqa: E731
 
     def more(c):
-        _, spare, deficit, _, _, _, k, go = c
+        _, spare, deficit, k, go = c
         return go & (k < max_rounds) & jnp.any(spare > 0) & jnp.any(deficit > 0)
 
     def round_(c):
-        x, spare, deficit, h_row, h_col, stale, k, _ = c
-        h_row, h_col = jax.lax.cond(stale, fresh_labels, lambda *_: (h_row, h_col), x, spare, deficit)
+        x, spare, deficit, k, _ = c
+        h_row, h_col = _hop_labels(zero_rows, x > 0, deficit, spare)
         reached = jnp.any((spare > 0) & (h_row < NO_LABEL))
         new = jax.lax.cond(reached, _augment, lambda x, s, d, *_: (x, s, d), x, spare, deficit, zero_t, h_row, h_col)
-        moved = jnp.any(new[1] != spare)
-        return *new, h_row, h_col, ~moved, k + 1, moved | ~stale  # after fresh labels, nothing moved: done
+        return *new, k + 1, reached
 
-    no_label = jnp.full(spare.shape, NO_LABEL)
-    init = (x, spare, deficit, no_label, no_label, jnp.bool_(True), jnp.int32(0), jnp.bool_(True))
-    x, spare, deficit, *_ = jax.lax.while_loop(more, round_, init)
+    x, spare, deficit, *_ = jax.lax.while_loop(more, round_, (x, spare, deficit, jnp.int32(0), jnp.bool_(True)))
     return x, spare, deficit
 
 
