@@ -242,8 +242,9 @@ def warm_start(state, paths: list[Path], config: A2CConfig, env: AMoDEnv):
     seeded = []
     for i, path in enumerate(paths):
         meta = checkpoint.load_meta(path)
+        saved = EnvConfig.from_dict(meta.get("env", {}))  # a field an older checkpoint lacks: its default
         theirs = {"a2c": {"network": meta.get("a2c", {}).get("network")},
-                  "env": {k: meta.get("env", {}).get(k, getattr(EnvConfig(), k)) for k in OBSERVATION_FIELDS}}
+                  "env": {k: getattr(saved, k) for k in OBSERVATION_FIELDS}}
         ours = {"a2c": {"network": config.network}, "env": {k: getattr(env.config, k) for k in OBSERVATION_FIELDS}}
         diff = differences(theirs, ours)
         if diff:

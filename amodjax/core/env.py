@@ -235,15 +235,13 @@ def observe(state: EnvState, scenario: Scenario, config: EnvConfig) -> jax.Array
     q = jnp.concatenate([q, jnp.zeros((max(lookahead + 1 - q.shape[0], 0), n), real)])[1 : lookahead + 1]
     revenue = jnp.concatenate([scenario.expected_revenue, jnp.zeros((lookahead + 1, n), real)])
     ahead = jax.lax.dynamic_slice_in_dim(revenue, state.t + 1, lookahead)
-    counts = [idle[None], idle[None] + q]  # (1, N), (L, N): vehicles, scaled alike
-    if config.demand_balance:
-        counts.append(net_requests(scenario, state.t, lookahead))
+    balance = net_requests(scenario, state.t, lookahead) if config.demand_balance else jnp.zeros((0, n), real)
     if config.features == "scale_free":
         regions = scenario.node_mask.sum()
-        share = scenario.fleet_size / regions
+        share = scenario.fleet_size / regions  # vehicle counts, and the balance as they are
         mean_revenue = scenario.expected_revenue.sum() / (regions * scenario.expected_revenue.shape[0])
-        counts, ahead = [c / share for c in counts], ahead / jnp.maximum(mean_revenue, 1e-30)
-    features = jnp.concatenate([*counts[:2], ahead, *counts[2:]]).T
+        idle, q, balance, ahead = idle / share, q / share, balance / share, ahead / jnp.maximum(mean_revenue, 1e-30)
+    features = jnp.concatenate([idle[None], idle[None] + q, ahead, balance]).T
     return features if config.features == "scale_free" else features * config.feature_scale
 
 

@@ -92,7 +92,10 @@ WORD = 32  # bits per word of a packed boolean matrix
 
 
 def _pack(bits, axis):
-    """Boolean (M, N) -> uint32 words along ``axis``: (W, N) for axis 0, (M, W) for axis 1 (W = ceil(size / 32))."""
+    """Boolean (M, N) -> uint32 words along ``axis``: (W, N) for axis 0, (M, W) for axis 1 (W = ceil(size / 32)).
+
+    ``jnp.packbits`` packs into bytes, four times the words per layer: 3-12% slower on heavy N=64 and N=100.
+    """
     words = -(-bits.shape[axis] // WORD)
     pad = [(0, 0), (0, 0)]
     pad[axis] = (0, words * WORD - bits.shape[axis])
