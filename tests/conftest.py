@@ -23,11 +23,18 @@ def data_dir() -> Path:
     return path
 
 
-# The tests' programs are tiny and compiled once or twice each, so LLVM's optimisation passes cost more
-# than they save (a quarter to a third of a training test's time; on 2 cores the suite took 11-14 minutes
-# instead of 16, the spread being the machine's).  Results do not depend on it: XLA's CPU backend compiles
-# without fast-math at every level.
-FAST_COMPILE = "--xla_backend_optimization_level=0"
+# The tests' programs are tiny and compiled once or twice each, so compiling is most of the suite's time
+# (about half of every in-process test's), and these flags halve it (a training chunk: 6.0-6.9 s -> 3.1-3.6 s):
+# * no LLVM optimisation passes (level 0): they cost more than they save on programs run a few times;
+# * XLA's older elemental emitters for fusions instead of its MLIR fusion emitters, whose pass pipelines
+#   were a fifth of a compile;
+# * no instructions above AVX, so no fused multiply-adds: LLVM contracts a multiply and an add only where
+#   they land in one kernel, so with FMA a training run resumed with other chunk sizes (another program,
+#   other fusions) came out 1 ulp from the uninterrupted one under the emitters above.  Without FMA every
+#   operation rounds once, whatever the fusions, as IEEE arithmetic prescribes.
+# Results do not depend on these flags otherwise: XLA's CPU backend compiles without fast-math at every
+# level.  Users get XLA's defaults (the resume test passes with them too).
+FAST_COMPILE = "--xla_backend_optimization_level=0 --xla_cpu_use_fusion_emitters=false --xla_cpu_max_isa=AVX"
 CACHE_OPTIONS = {"jax_persistent_cache_min_compile_time_secs": 0.2, "jax_persistent_cache_min_entry_size_bytes": 0}
 
 
