@@ -5,13 +5,14 @@
 Each flag set compiles the same program (``make_train``'s chunk: 2 updates of 4 episodes on a small
 city, as the tests' runs) in a fresh interpreter, the sets taking turns ``--repeats`` times, since
 this machine's speed drifts between runs minutes apart.  The table gives each set's median trace +
-lowering and compile seconds.  The first row is XLA's defaults (what users get); the last is
-``tests/conftest.py``'s ``FAST_COMPILE``.
+lowering and compile seconds: first XLA's defaults (what users get), then the flags of
+``tests/conftest.py``'s ``FAST_COMPILE`` added one at a time, the last row being the tests' own.
 """
 
 from __future__ import annotations
 
 import argparse
+import ast
 import json
 import os
 import subprocess
@@ -24,13 +25,22 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import markdown_table  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
-FLAG_SETS = {
-    "XLA's defaults": "",
-    "level 0": "--xla_backend_optimization_level=0",
-    "level 0, elemental emitters": "--xla_backend_optimization_level=0 --xla_cpu_use_fusion_emitters=false",
-    "level 0, elemental emitters, AVX (the tests')": (
-        "--xla_backend_optimization_level=0 --xla_cpu_use_fusion_emitters=false --xla_cpu_max_isa=AVX"),
-}
+
+
+def tests_flags() -> list[str]:
+    """``FAST_COMPILE`` of ``tests/conftest.py``, read from its source (importing it needs pytest)."""
+    tree = ast.parse((ROOT / "tests" / "conftest.py").read_text())
+    value = next(node.value for node in tree.body if isinstance(node, ast.Assign)
+                 and any(getattr(t, "id", None) == "FAST_COMPILE" for t in node.targets))
+    return ast.literal_eval(value).split()
+
+
+def flag_sets() -> dict[str, str]:
+    """XLA's defaults, then the tests' flags added one at a time (the last set is all of them)."""
+    flags = tests_flags()
+    return {"XLA's defaults": "", **{" + ".join(flags[: i + 1]): " ".join(flags[: i + 1]) for i in range(len(flags))}}
+
+
 PROBE = """
 import json, sys, time, jax, amodjax
 from amodjax.agents.a2c import A2CConfig, make_train
@@ -55,20 +65,20 @@ def main() -> None:
     p.add_argument("--city", default="grid2x2")
     p.add_argument("--steps", type=int, default=4)
     args = p.parse_args()
-    runs = {name: [] for name in FLAG_SETS}
+    sets = flag_sets()
+    runs = {name: [] for name in sets}
     for _ in range(args.repeats):
-        for name, flags in FLAG_SETS.items():
+        for name, flags in sets.items():
             runs[name].append(probe(flags, args.city, args.steps))
             print(name, runs[name][-1], flush=True)
     base = np.median([r["compile_s"] for r in runs["XLA's defaults"]])
     rows = []
-    for name, flags in FLAG_SETS.items():
+    for name in sets:
         lower, compile_s = (float(np.median([r[k] for r in runs[name]])) for k in ("lower_s", "compile_s"))
-        rows.append([name, f"`{flags}`" if flags else "-", f"{lower:.2f}", f"{compile_s:.2f}",
-                     f"{base / compile_s:.2f}x"])
+        rows.append([name, f"{lower:.2f}", f"{compile_s:.2f}", f"{base / compile_s:.2f}x"])
     print()
     print(f"{args.city}, {args.steps} steps, median of {args.repeats} (sets alternated)")
-    print(markdown_table(["flags", "XLA_FLAGS", "trace + lower s", "compile s", "compile vs defaults"], rows))
+    print(markdown_table(["XLA_FLAGS", "trace + lower s", "compile s", "compile vs defaults"], rows))
 
 
 if __name__ == "__main__":

@@ -24,7 +24,8 @@ def data_dir() -> Path:
 
 
 # The tests' programs are tiny and compiled once or twice each, so compiling is most of the suite's time
-# (about half of every in-process test's), and these flags halve it (a training chunk: 6.0-6.9 s -> 3.1-3.6 s):
+# (about half of every in-process test's), and these flags cut it 2-3x (a training chunk: 10.4 s with XLA's
+# defaults, 3.5 s with these; `python benchmarks/bench_compile.py`, two runs):
 # * no LLVM optimisation passes (level 0): they cost more than they save on programs run a few times;
 # * XLA's older elemental emitters for fusions instead of its MLIR fusion emitters, whose pass pipelines
 #   were a fifth of a compile;
@@ -32,8 +33,8 @@ def data_dir() -> Path:
 #   they land in one kernel, so with FMA a training run resumed with other chunk sizes (another program,
 #   other fusions) came out 1 ulp from the uninterrupted one under the emitters above.  Without FMA every
 #   operation rounds once, whatever the fusions, as IEEE arithmetic prescribes.
-# Results do not depend on these flags otherwise: XLA's CPU backend compiles without fast-math at every
-# level.  Users get XLA's defaults (the resume test passes with them too).
+# The flags change roundings, not semantics: XLA's CPU backend compiles without fast-math under all of
+# them.  Users get XLA's defaults (the resume test passes with them too).
 FAST_COMPILE = "--xla_backend_optimization_level=0 --xla_cpu_use_fusion_emitters=false --xla_cpu_max_isa=AVX"
 CACHE_OPTIONS = {"jax_persistent_cache_min_compile_time_secs": 0.2, "jax_persistent_cache_min_entry_size_bytes": 0}
 
