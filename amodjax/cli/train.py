@@ -29,7 +29,8 @@ episode, :func:`amodjax.core.augment.reweight_demand`) to the validation sets th
 ``--val-scenario C ...`` cities that are not trained on; ``--keep-validated`` keeps every validated
 policy (``validated/checkpoint_<update>.msgpack``), to compare selection rules afterwards.
 ``--resume`` continues an interrupted run from its last checkpoint exactly as if it had not
-been interrupted (log, validations and best checkpoint included).  ``--init CHECKPOINT`` starts
+been interrupted (log, validations and best checkpoint included).  Ctrl-C stops a run at its next
+checkpoint and names its update (a second Ctrl-C stops it at once; :mod:`amodjax.cli.interrupt`).  ``--init CHECKPOINT`` starts
 from a trained policy's networks instead of random ones (fine-tuning, or a curriculum: a policy
 trained on a small city continued on larger ones); the run's checkpoints record where it started.
 
@@ -58,6 +59,7 @@ from amodjax import distributed
 from amodjax.agents import checkpoint
 from amodjax.agents.a2c import A2C, DEMAND_STREAM, RETURNS, A2CConfig, grid_shape, make_train
 from amodjax.agents.networks import KINDS
+from amodjax.cli.interrupt import StopRequest
 from amodjax.cli.options import add_scenario_args, env_config_from_args, scenario_from_args, seed_arg
 from amodjax.configs import differences
 from amodjax.core.augment import reweight_demand, with_headroom
@@ -128,7 +130,8 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="start from this checkpoint's networks (fine-tuning; the optimiser starts afresh): a "
                         "checkpoint file or a run directory (its best); a run of several seeds gives seed s its "
                         "seed_<s>. The GCN's parameters fit any city; features must match")
-    t.add_argument("--resume", action="store_true", help="continue from the last checkpoint(s) in OUT")
+    t.add_argument("--resume", action="store_true", help="continue from the last checkpoint(s) in OUT; give the run's other options again, as "
+                        "first typed (a different configuration is refused, naming what differs)")
     t.add_argument("--overwrite", action="store_true", help="start afresh in an OUT that holds a run (deletes it)")
     t.add_argument("--max-updates", type=int,
                    help="stop (with a checkpoint) after this many updates in this invocation; --resume later")
@@ -503,61 +506,68 @@ def train(args: argparse.Namespace, run: Run) -> int:
                dynamic_ncols=True)
     t_start = time.perf_counter()
     first_call_s = None
+    saved = done if args.resume else None  # the update of the last checkpoint this run can resume from
+    stop = StopRequest("\nstopping at the next checkpoint (Ctrl-C again to stop now)",
+                       enabled=jax.process_count() == 1)
     try:
-        while done < stop_at:
-            n = min(config.updates_per_call, stop_at - done, val_every - done % val_every)
-            t0 = time.perf_counter()
-            state, metrics = chunk_seeds(state, scenario, n)
-            metrics = distributed.fetch(jax.block_until_ready(metrics))  # (S, n) each
-            host = _host(state)
-            if first_call_s is None:  # includes the compilation
-                first_call_s = time.perf_counter() - t0
-            wall = prior_wall + time.perf_counter() - t_start
-            for i in range(len(seeds)):
-                for j in range(n):
-                    u = done + j + 1
-                    by_city = {f"reward:{name}": f"{float(metrics['reward_by_city'][i, j, c]):.6g}"
-                               for c, name in enumerate(run.names) if len(run.names) > 1}
-                    logs[i].append({"update": u, "episodes": u * config.batch, "wall_s": f"{wall:.3f}",
-                                    **{k: f"{float(metrics[k][i, j]):.6g}" for k in LOG_FIELDS[3:]}, **by_city})
-            done += n
-            if done % val_every == 0 or done == config.updates:
-                # every validation set's reward, scored by the mean gain vs ED over the sets
-                actor = state.params["actor"]
-                rewards = {name: distributed.fetch(policies(actor, val_keys, sc, "mean")["reward"]).mean(1)
-                           for name, sc in val_sets}
-                for i, d in enumerate(dirs):
-                    gains = {name: _gain(float(r[i]), ed_val[name]) for name, r in rewards.items()}
-                    g = float(np.mean(list(gains.values())))
-                    r = float(np.mean([float(x[i]) for x in rewards.values()]))
-                    vals[i].append({"update": done, "episodes": done * config.batch, "reward": f"{r:.6g}",
-                                    "ed_reward": f"{np.mean(list(ed_val.values())):.6g}", "gain_vs_ed_pct": f"{g:.4g}",
-                                    **({f"gain_vs_ed_pct:{k}": f"{v:.4g}" for k, v in gains.items()}
-                                       if len(gains) > 1 else {})})
-                    if g > best[i]["gain_vs_ed_pct"]:
-                        best[i] = {"reward": r, "gain_vs_ed_pct": g, "update": done}
-                        best_actor[i] = _seed_slice(host.params["actor"], i)
-                        if writer:
-                            checkpoint.save(d / checkpoint.BEST, _seed_slice(host, i),
+        with stop:
+            while done < stop_at and not stop.requested:
+                n = min(config.updates_per_call, stop_at - done, val_every - done % val_every)
+                t0 = time.perf_counter()
+                state, metrics = chunk_seeds(state, scenario, n)
+                metrics = distributed.fetch(jax.block_until_ready(metrics))  # (S, n) each
+                host = _host(state)
+                if first_call_s is None:  # includes the compilation
+                    first_call_s = time.perf_counter() - t0
+                wall = prior_wall + time.perf_counter() - t_start
+                for i in range(len(seeds)):
+                    for j in range(n):
+                        u = done + j + 1
+                        by_city = {f"reward:{name}": f"{float(metrics['reward_by_city'][i, j, c]):.6g}"
+                                   for c, name in enumerate(run.names) if len(run.names) > 1}
+                        logs[i].append({"update": u, "episodes": u * config.batch, "wall_s": f"{wall:.3f}",
+                                        **{k: f"{float(metrics[k][i, j]):.6g}" for k in LOG_FIELDS[3:]}, **by_city})
+                done += n
+                if done % val_every == 0 or done == config.updates:
+                    # every validation set's reward, scored by the mean gain vs ED over the sets
+                    actor = state.params["actor"]
+                    rewards = {name: distributed.fetch(policies(actor, val_keys, sc, "mean")["reward"]).mean(1)
+                               for name, sc in val_sets}
+                    for i, d in enumerate(dirs):
+                        gains = {name: _gain(float(r[i]), ed_val[name]) for name, r in rewards.items()}
+                        g = float(np.mean(list(gains.values())))
+                        r = float(np.mean([float(x[i]) for x in rewards.values()]))
+                        vals[i].append({"update": done, "episodes": done * config.batch, "reward": f"{r:.6g}",
+                                        "ed_reward": f"{np.mean(list(ed_val.values())):.6g}",
+                                        "gain_vs_ed_pct": f"{g:.4g}",
+                                        **({f"gain_vs_ed_pct:{k}": f"{v:.4g}" for k, v in gains.items()}
+                                           if len(gains) > 1 else {})})
+                        if g > best[i]["gain_vs_ed_pct"]:
+                            best[i] = {"reward": r, "gain_vs_ed_pct": g, "update": done}
+                            best_actor[i] = _seed_slice(host.params["actor"], i)
+                            if writer:
+                                checkpoint.save(d / checkpoint.BEST, _seed_slice(host, i),
+                                                {**run.base_meta, "seed": seeds[i], "wall_s": wall, "best": best[i]})
+                        if writer and args.keep_validated:
+                            checkpoint.save(d / VALIDATED / f"checkpoint_{done}.msgpack", _seed_slice(host, i),
                                             {**run.base_meta, "seed": seeds[i], "wall_s": wall, "best": best[i]})
-                    if writer and args.keep_validated:
-                        checkpoint.save(d / VALIDATED / f"checkpoint_{done}.msgpack", _seed_slice(host, i),
-                                        {**run.base_meta, "seed": seeds[i], "wall_s": wall, "best": best[i]})
-            # the log first, then the checkpoint: a resumed run truncates the log to its checkpoint
-            for i, d in enumerate(dirs if writer else []):
-                _write_csv(d / "log.csv", log_fields, logs[i])
-                _write_csv(d / "validation.csv", val_fields, vals[i])
-                checkpoint.save(d / checkpoint.LAST, _seed_slice(host, i),
-                                {**run.base_meta, "seed": seeds[i], "wall_s": wall, "best": best[i]})
-            bar.update(n)
-            bar.set_postfix(reward=f"{float(metrics['reward'].mean()):.0f}",
-                            served=f"{float(metrics['served_demand'].mean()):.0f}",
-                            reb_cost=f"{float(metrics['rebalancing_cost'].mean()):.0f}")
+                # the log first, then the checkpoint: a resumed run truncates the log to its checkpoint
+                for i, d in enumerate(dirs if writer else []):
+                    _write_csv(d / "log.csv", log_fields, logs[i])
+                    _write_csv(d / "validation.csv", val_fields, vals[i])
+                    checkpoint.save(d / checkpoint.LAST, _seed_slice(host, i),
+                                    {**run.base_meta, "seed": seeds[i], "wall_s": wall, "best": best[i]})
+                saved = done
+                bar.update(n)
+                bar.set_postfix(reward=f"{float(metrics['reward'].mean()):.0f}",
+                                served=f"{float(metrics['served_demand'].mean()):.0f}",
+                                reb_cost=f"{float(metrics['rebalancing_cost'].mean()):.0f}")
     except KeyboardInterrupt:
         bar.close()
-        print(f"\ninterrupted after update {done}; resume with --resume (checkpoints in {args.out})")
-        return 130
+        return interrupted(args, saved)
     bar.close()
+    if stop.requested:
+        return interrupted(args, saved)
     train_wall = prior_wall + time.perf_counter() - t_start
     if done < config.updates:
         if writer:
@@ -565,8 +575,24 @@ def train(args: argparse.Namespace, run: Run) -> int:
         return 0
     if not writer:  # the held-out evaluation runs on process 0's devices alone
         return 0
-    return report(args, run, (policies, ed), _host(state).params["actor"], best_actor, train_wall, first_call_s,
-                  ed_val)
+    try:
+        return report(args, run, (policies, ed), _host(state).params["actor"], best_actor, train_wall, first_call_s,
+                      ed_val)
+    except KeyboardInterrupt:
+        print(f"\ninterrupted in the final evaluation; --resume runs it (checkpoints in {args.out})", file=sys.stderr)
+        return 130
+
+
+def interrupted(args: argparse.Namespace, saved: int | None) -> int:
+    """Say where an interrupted run stands (``saved``: the update of its last checkpoint, None if none); exit
+    status 130, as a shell gives a command stopped by Ctrl-C."""
+    if saved is None:
+        print("\ninterrupted before the first checkpoint: nothing was saved; run the same command again",
+              file=sys.stderr)
+    else:
+        print(f"\ninterrupted after update {saved}; resume with --resume (checkpoints in {args.out})",
+              file=sys.stderr)
+    return 130
 
 
 def report(args, run: Run, rollouts, last_actor, best_actor, train_wall: float, first_call_s, ed_val: dict) -> int:
