@@ -30,9 +30,10 @@ episode, :func:`amodjax.core.augment.reweight_demand`) to the validation sets th
 policy (``validated/checkpoint_<update>.msgpack``), to compare selection rules afterwards.
 ``--resume`` continues an interrupted run from its last checkpoint exactly as if it had not
 been interrupted (log, validations and best checkpoint included).  Ctrl-C stops a run at its next
-checkpoint and names its update (a second Ctrl-C stops it at once; :mod:`amodjax.cli.interrupt`).  ``--init CHECKPOINT`` starts
-from a trained policy's networks instead of random ones (fine-tuning, or a curriculum: a policy
-trained on a small city continued on larger ones); the run's checkpoints record where it started.
+checkpoint and names its update (a second Ctrl-C stops it at once; :mod:`amodjax.cli.interrupt`).
+``--init CHECKPOINT`` starts from a trained policy's networks instead of random ones (fine-tuning, or a
+curriculum: a policy trained on a small city continued on larger ones); the run's checkpoints record
+where it started.
 
 Devices and hosts: an update's episodes are spread over every device JAX sees (``--devices``
 limits them) and, with ``--coordinator/--num-processes/--process-id`` (or ``JAX_*`` variables, or
@@ -130,8 +131,9 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="start from this checkpoint's networks (fine-tuning; the optimiser starts afresh): a "
                         "checkpoint file or a run directory (its best); a run of several seeds gives seed s its "
                         "seed_<s>. The GCN's parameters fit any city; features must match")
-    t.add_argument("--resume", action="store_true", help="continue from the last checkpoint(s) in OUT; give the run's other options again, as "
-                        "first typed (a different configuration is refused, naming what differs)")
+    t.add_argument("--resume", action="store_true",
+                   help="continue from the last checkpoint(s) in OUT; give the run's other options again, as first "
+                        "typed (a different configuration is refused, naming what differs)")
     t.add_argument("--overwrite", action="store_true", help="start afresh in an OUT that holds a run (deletes it)")
     t.add_argument("--max-updates", type=int,
                    help="stop (with a checkpoint) after this many updates in this invocation; --resume later")
