@@ -87,6 +87,9 @@ def resolve(path: str | Path, name: str = BEST) -> Path:
         if not (path / name).exists() and seeds:
             raise FileNotFoundError(f"{path} holds the runs of several seeds ({', '.join(seeds)}): "
                                     f"pick one, e.g. {path / seeds[0]}")
+        if not (path / name).is_file() and name == BEST and (path / LAST).is_file():
+            raise FileNotFoundError(f"no checkpoint at {path / name}: the run stopped before its first validation; "
+                                    f"its last policy is {path / LAST} (give that file to use it)")
         path = path / name
     if not path.is_file():
         raise FileNotFoundError(f"no checkpoint at {path}")

@@ -31,7 +31,7 @@ from amodjax.configs import differences
 from amodjax.core.env import AMoDEnv, EnvConfig
 from amodjax.core.episode import ACTION_MODES
 from amodjax.core.scenario import ScenarioError
-from amodjax.eval.evaluation import summarize
+from amodjax.eval.evaluation import episode_sharding, summarize
 from amodjax.eval.tables import csv_text, format_run, format_table
 from amodjax.io import atomic_write_text, check_writable
 from amodjax.policies import registry
@@ -105,6 +105,7 @@ def main(argv=None) -> int:
     args = parse_args(argv)
     try:  # the environment, every scenario and output path are checked before the first episode
         distributed.initialize(args)
+        episode_sharding(args.devices)  # a count of devices JAX does not see is refused before any work
         env = AMoDEnv(sweep_env_config(args))
         scenarios = {name: scenario_from_args(args, name) for name in args.scenario}
         for path, what in ((args.out, "--out"), (args.table, "--table"), (args.csv, "--csv")):

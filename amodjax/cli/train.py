@@ -288,8 +288,7 @@ def _stack(trees):
 def training_sharding(devices: int | None, batch: int):
     """The sharding of an update's ``batch`` episodes over ``devices`` devices (None: all), or None for one."""
     available = jax.device_count()
-    if devices is not None and not 1 <= devices <= available:
-        raise ValueError(f"--devices must be in [1, {available}] (the devices JAX sees), got {devices}")
+    episode_sharding(devices)  # refuses a count of devices JAX does not see
     if devices is None:  # all devices, if the batch splits over them (the paper's batch of 1 does not)
         devices = available if batch % available == 0 else 1
         if devices < available:

@@ -21,8 +21,12 @@ KPIS = ("reward", "served_demand", "requests", "revenue", "trip_cost", "rebalanc
 
 
 def episode_sharding(devices: int | None = None) -> NamedSharding | None:
-    """Sharding of a batch of episodes over the first ``devices`` devices (None: one device)."""
-    devices = jax.device_count() if devices is None else devices
+    """Sharding of a batch of episodes over the first ``devices`` devices (None: all of them; None is returned
+    for one).  ``ValueError`` for a count outside ``[1, jax.device_count()]``."""
+    available = jax.device_count()
+    if devices is not None and not 1 <= devices <= available:
+        raise ValueError(f"--devices must be in [1, {available}] (the devices JAX sees), got {devices}")
+    devices = available if devices is None else devices
     if devices <= 1:
         return None
     # Auto axis types: with the default (explicit) mesh a vmapped solver fails to find the axis.

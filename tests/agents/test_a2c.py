@@ -283,6 +283,17 @@ def test_several_seeds_train_together_like_separate_runs(tmp_path):
         checkpoint.resolve(both)
 
 
+def test_a_run_without_a_validated_policy_points_to_its_last_checkpoint(tmp_path):
+    """A run stopped before its first validation has checkpoint_last only: checkpoint:DIR says so and names it."""
+    out = tmp_path / "early"  # what such a run leaves (resolve looks at the names only)
+    out.mkdir()
+    (out / checkpoint.LAST).write_bytes(b"")
+    with pytest.raises(FileNotFoundError, match=f"stopped before its first validation; its last policy is "
+                                                f"{out / checkpoint.LAST}"):
+        checkpoint.resolve(out)
+    assert checkpoint.resolve(out / checkpoint.LAST) == out / checkpoint.LAST
+
+
 @pytest.mark.slow
 def test_resume_after_an_interruption_reproduces_the_uninterrupted_run(tmp_path):
     """Logs, validations, the last and the best checkpoint of an interrupted and resumed run equal

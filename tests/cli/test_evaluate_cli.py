@@ -81,3 +81,14 @@ def test_a_sub_city_by_name_takes_the_knobs_and_all_regions_is_the_city(tmp_path
     assert same["steps"] == corners["steps"] == 5
     np.testing.assert_array_equal(same["per_episode"]["reward"], whole["per_episode"]["reward"])
     assert corners["scenario"] == "grid3x3[0,2,6,8;knn=1]" and corners["requests"]["mean"] < whole["requests"]["mean"]
+
+
+@pytest.mark.parametrize("devices", [0, -1, "more"])
+def test_a_count_of_devices_jax_does_not_see_is_refused_before_any_episode(devices, tmp_path, capsys):
+    import jax
+
+    count = jax.device_count() + 1 if devices == "more" else devices
+    assert evaluate.main(["--scenario", "grid2x2", "--devices", str(count), "--out", str(tmp_path / "r.json")]) == 2
+    message = f"--devices must be in [1, {jax.device_count()}] (the devices JAX sees), got {count}"
+    assert message in capsys.readouterr().err
+    assert not (tmp_path / "r.json").exists()
