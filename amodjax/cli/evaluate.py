@@ -131,6 +131,10 @@ def main(argv=None) -> int:
             except (FileNotFoundError, ValueError) as e:
                 print(f"error: {e}", file=sys.stderr)
                 return 2
+            except KeyboardInterrupt:  # Ctrl-C: what finished is printed above; no file is written
+                print(f"\ninterrupted at {policy} on {name} ({len(results)} of "
+                      f"{len(scenarios) * len(args.policy)} evaluations done): nothing written", file=sys.stderr)
+                return 130
             result = {
                 "scenario": name, "policy": policy, "episodes": args.episodes, "seed": args.seed,
                 "batch": run["batch"], "solver": env.config.solver.backend, "steps": scenario.steps,

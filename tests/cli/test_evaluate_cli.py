@@ -92,3 +92,21 @@ def test_a_count_of_devices_jax_does_not_see_is_refused_before_any_episode(devic
     message = f"--devices must be in [1, {jax.device_count()}] (the devices JAX sees), got {count}"
     assert message in capsys.readouterr().err
     assert not (tmp_path / "r.json").exists()
+
+
+def test_ctrl_c_in_a_sweep_says_how_far_it_got_and_writes_nothing(tmp_path, monkeypatch, capsys):
+    from amodjax.policies import registry
+
+    real = registry.evaluate
+
+    def ctrl_c_at_the_second(policy, *a):
+        if policy == "none":
+            raise KeyboardInterrupt
+        return real(policy, *a)
+
+    monkeypatch.setattr(registry, "evaluate", ctrl_c_at_the_second)
+    out = tmp_path / "r.json"
+    rc = evaluate.main(["--scenario", "grid2x2", "--steps", "3", "--episodes", "2", "--policy", "ed", "none",
+                        "--out", str(out)])
+    assert rc == 130 and not out.exists()
+    assert "interrupted at none on grid2x2 (1 of 2 evaluations done): nothing written" in capsys.readouterr().err
