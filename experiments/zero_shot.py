@@ -50,6 +50,7 @@ from amodjax.agents.a2c import RETURNS
 from amodjax.cities import load_scenario
 from amodjax.cli import evaluate, train
 from amodjax.cli.options import FEATURES_METAVAR, features_arg
+from amodjax.core.augment import check_spread
 from amodjax.core.scenario import ScenarioError, demand_profile
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -101,9 +102,12 @@ def check_budget(out: Path, episodes: int, returns: str = "episode", demand_spre
 
 
 def check_demand_spread(parser: argparse.ArgumentParser, demand_spread: float, option: str = "--demand-spread") -> None:
-    """``--demand-spread`` (or ``option``): finite and >= 0, or the parser's error (exit status 2)."""
-    if not 0 <= demand_spread < float("inf"):
-        parser.error(f"{option} must be finite and >= 0, got {demand_spread}")
+    """``--demand-spread`` (or ``option``): in ``[0, MAX_SPREAD]`` (:func:`amodjax.core.augment.check_spread`), or the
+    parser's error (exit status 2)."""
+    try:
+        check_spread(option, demand_spread)
+    except ValueError as e:
+        parser.error(str(e))
 
 
 def spread_tag(demand_spread: float, val_spread: float = 0.0) -> str:

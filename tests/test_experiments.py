@@ -66,9 +66,9 @@ def test_zero_shot_refuses_a_pair_that_is_not_two_cities(pair, monkeypatch, caps
 
 def test_zero_shot_refuses_a_negative_demand_spread(monkeypatch, capsys):
     err = _refused(monkeypatch, capsys, "zero_shot", "--demand-spread", "-1")
-    assert "--demand-spread must be finite and >= 0, got -1.0" in err
+    assert "--demand-spread must be in [0, 10] (a log-normal sd; larger overflows float32), got -1.0" in err
     err = _refused(monkeypatch, capsys, "zero_shot", "--val-demand-spread", "nan")
-    assert "--val-demand-spread must be finite and >= 0, got nan" in err
+    assert "--val-demand-spread must be in [0, 10] (a log-normal sd; larger overflows float32), got nan" in err
 
 
 def test_leave_one_out_refuses_to_leave_out_a_city_it_does_not_train_on(monkeypatch, capsys):
@@ -162,7 +162,7 @@ def test_leave_one_out_reuses_a_finished_run_of_the_same_budget_and_trains_anoth
 
 def test_leave_one_out_refuses_a_negative_demand_spread(monkeypatch, capsys):
     err = _refused(monkeypatch, capsys, "leave_one_out", "--demand-spread", "-0.5")
-    assert "--demand-spread must be finite and >= 0, got -0.5" in err
+    assert "--demand-spread must be in [0, 10] (a log-normal sd; larger overflows float32), got -0.5" in err
 
 
 def test_zero_shot_names_its_results_and_refuses_a_repeated_pair(monkeypatch):

@@ -50,7 +50,7 @@ from jax.tree_util import Partial
 from amodjax import distributed
 from amodjax.agents.distributions import MaskedDirichlet
 from amodjax.agents.networks import KINDS, NetworkKind, init_params, make_actor_critic
-from amodjax.core.augment import reweight_demand
+from amodjax.core.augment import check_spread, reweight_demand
 from amodjax.core.env import AMoDEnv, EnvConfig
 from amodjax.core.episode import ACTION_MODES, ActionMode, Transition, rollout
 from amodjax.core.scenario import Scenario, city, is_stacked
@@ -115,8 +115,7 @@ class A2CConfig:
         if self.returns not in RETURNS:
             raise ValueError(f"returns must be one of {RETURNS}, got {self.returns!r}")
         for name in ("demand_spread", "demand_volume"):
-            if not 0 <= getattr(self, name) < float("inf"):
-                raise ValueError(f"{name} must be finite and >= 0, got {getattr(self, name)}")
+            check_spread(name, getattr(self, name))
         if not 0 <= self.final_lr_fraction <= 1:
             raise ValueError(f"final_lr_fraction must be in [0, 1], got {self.final_lr_fraction}")
         if self.max_grad_norm is not None and not self.max_grad_norm > 0:

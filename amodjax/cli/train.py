@@ -63,7 +63,7 @@ from amodjax.agents.networks import KINDS
 from amodjax.cli.interrupt import StopRequest
 from amodjax.cli.options import add_scenario_args, env_config_from_args, scenario_from_args, seed_arg
 from amodjax.configs import differences
-from amodjax.core.augment import reweight_demand, with_headroom
+from amodjax.core.augment import check_spread, reweight_demand, with_headroom
 from amodjax.core.env import AMoDEnv, EnvConfig
 from amodjax.core.episode import ACTION_MODES, batch_rollout, episode_keys, episode_totals
 from amodjax.core.scenario import Scenario, ScenarioError, city, stack
@@ -321,6 +321,20 @@ def make_rollouts(agent, env: AMoDEnv):
     return policies, ed
 
 
+def divergence(metrics: dict, first_update: int, seeds: list[int]) -> str | None:
+    """What went non-finite first in a chunk's ``metrics`` ((S, n) each, updates ``first_update + 1 ..``), or None.
+
+    A NaN loss makes NaN parameters, whose actions the environment sanitises into ED's: the run would go on
+    and report ED's reward as the policy's.  So the run stops there instead."""
+    for name in ("actor_loss", "critic_loss"):
+        bad = ~np.isfinite(np.asarray(metrics[name]))
+        if bad.any():
+            i, j = np.argwhere(bad)[0]
+            return f"training diverged: {name} is {float(metrics[name][i, j])} at update {first_update + j + 1} " \
+                   f"of seed {seeds[i]}"
+    return None
+
+
 def _gain(reward: float, ed_reward: float) -> float:
     return 100 * (reward - ed_reward) / abs(ed_reward)
 
@@ -391,8 +405,7 @@ def prepare(args: argparse.Namespace) -> Run:
     for name in ("val_episodes", "eval_episodes", "max_updates"):
         if getattr(args, name) is not None and getattr(args, name) < 1:  # (--max-updates 0 would save nothing)
             raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
-    if not np.isfinite(args.val_demand_spread) or args.val_demand_spread < 0:
-        raise ValueError(f"--val-demand-spread must be a finite number >= 0, got {args.val_demand_spread}")
+    check_spread("--val-demand-spread", args.val_demand_spread)
     trained_on = set(names) & set(args.val_scenario)
     if trained_on or len(set(args.val_scenario)) != len(args.val_scenario):
         raise ValueError(f"--val-scenario must list other cities than --scenario, each once: "
@@ -517,6 +530,11 @@ def train(args: argparse.Namespace, run: Run) -> int:
                 t0 = time.perf_counter()
                 state, metrics = chunk_seeds(state, scenario, n)
                 metrics = distributed.fetch(jax.block_until_ready(metrics))  # (S, n) each
+                if diverged := divergence(metrics, done, seeds):
+                    bar.close()
+                    kept = "nothing was saved" if saved is None else f"the checkpoint of update {saved} is unchanged"
+                    print(f"error: {diverged}; stopped ({kept})", file=sys.stderr)
+                    return 1
                 host = _host(state)
                 if first_call_s is None:  # includes the compilation
                     first_call_s = time.perf_counter() - t0

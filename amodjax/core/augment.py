@@ -33,6 +33,18 @@ from amodjax.core.scenario import Scenario
 FACTOR_MAX = 4.0  # a cell's rate grows at most 4x (with_headroom widens the Poisson sampler once for that)
 CLIP_SD = 2.0  # the log-factors are clipped at 2 standard deviations: no region's demand vanishes or explodes
 VOLUME_STREAM = 1  # the volume factor's key: fold_in(key, 1), so the spread's factors do not depend on it
+# The largest spread (and volume spread) taken.  In float32 a_i b_j = exp(s (z_i + w_j)) overflows past s ~ 22
+# (|z|, |w| <= 2), and already at 10 a city's cells sit at the cap or near 0: what a larger s would add is NaN.
+MAX_SPREAD = 10.0
+
+
+def check_spread(name: str, value: float) -> float:
+    """``value`` if it is a spread this module can apply (``0 <= value <= MAX_SPREAD``), else ``ValueError``
+    naming ``name``."""
+    if not 0 <= value <= MAX_SPREAD:
+        raise ValueError(f"{name} must be in [0, {MAX_SPREAD:g}] (a log-normal sd; larger overflows float32), "
+                         f"got {value}")
+    return value
 
 
 def demand_factors(key: jax.Array, num_regions: int, spread: float) -> jax.Array:

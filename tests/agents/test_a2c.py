@@ -431,10 +431,11 @@ def test_demand_spread_on_stacked_cities_runs_and_a_negative_one_is_refused():
     _, init, chunk = make_train(dataclasses.replace(TINY, demand_spread=0.5), AMoDEnv())
     _, metrics = chunk(init(jax.random.key(0), both), both)
     assert np.isfinite(np.asarray(metrics["reward_by_city"])).all()
-    for bad in (-0.1, float("inf"), float("nan")):
+    for bad in (-0.1, float("inf"), float("nan"), 30.0):  # 30: exp(2 s) squared overflows float32 (NaN factors)
         for name in ("demand_spread", "demand_volume"):
-            with pytest.raises(ValueError, match=f"{name} must be finite and >= 0"):
+            with pytest.raises(ValueError, match=rf"{name} must be in \[0, 10\]"):
                 A2CConfig(**{name: bad})
+    assert A2CConfig(demand_spread=10.0).demand_spread == 10.0
     assert A2CConfig(demand_volume=0.5).reweights_demand and not A2CConfig().reweights_demand
 
 
@@ -496,7 +497,8 @@ def test_validation_sets_reweighted_and_held_out_and_the_kept_policies(tmp_path,
     _train(tmp_path, "val", "--overwrite", "--max-updates", "2")  # without the option: no stale policies left
     assert not list((out / train.VALIDATED).glob("checkpoint_*.msgpack"))
     capsys.readouterr()
-    for extra, message in ((["--val-demand-spread", "-1"], "--val-demand-spread must be a finite number >= 0"),
+    for extra, message in ((["--val-demand-spread", "-1"], "--val-demand-spread must be in [0, 10]"),
+                           (["--val-demand-spread", "100"], "--val-demand-spread must be in [0, 10]"),
                            (["--val-scenario", "grid2x2"], "other cities than --scenario"),
                            (["--val-scenario", "grid2x3", "--network", "mlp"], "--val-scenario needs --network gcn"),
                            (["--val-scenario", "no_such_city"], "no_such_city")):

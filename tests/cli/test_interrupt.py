@@ -72,3 +72,30 @@ def test_a_second_ctrl_c_before_the_first_checkpoint_says_nothing_was_saved(tmp_
     assert train.main([*ARGS, "--out", str(out)]) == 130
     assert "before the first checkpoint: nothing was saved" in capsys.readouterr().err
     assert not (out / checkpoint.LAST).exists()
+
+
+def test_a_non_finite_loss_stops_the_run_naming_the_update_and_keeps_the_last_checkpoint(tmp_path, monkeypatch,
+                                                                                          capsys):
+    """NaN parameters act as ED (their actions are sanitised): a diverged run must stop, not report ED's reward."""
+    import jax.numpy as jnp
+
+    real = train.make_train
+
+    def poisoned_after_update_2(config, env, sharding=None):
+        agent, init, chunk = real(config, env, sharding)
+
+        def chunk_with_nan(ts, scenario, n=config.updates_per_call):
+            ts, metrics = chunk(ts, scenario, n)
+            updates = ts.update - n + 1 + jnp.arange(n)  # the updates this chunk ran
+            return ts, {**metrics, "critic_loss": jnp.where(updates > 2, jnp.nan, metrics["critic_loss"])}
+
+        return agent, init, chunk_with_nan
+
+    monkeypatch.setattr(train, "make_train", poisoned_after_update_2)
+    out = tmp_path / "run"
+    assert train.main([*ARGS, "--out", str(out)]) == 1
+    err = capsys.readouterr().err
+    assert "training diverged: critic_loss is nan at update 3 of seed 0" in err
+    assert "the checkpoint of update 2 is unchanged" in err
+    state, _ = checkpoint._read(out / checkpoint.LAST)
+    assert int(state["update"]) == 2 and not (out / "summary.json").exists()

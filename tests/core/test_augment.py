@@ -7,7 +7,15 @@ import numpy as np
 import pytest
 
 from amodjax.cities.synthetic import grid_city
-from amodjax.core.augment import CLIP_SD, FACTOR_MAX, reweight_demand, volume_factor, with_headroom
+from amodjax.core.augment import (
+    CLIP_SD,
+    FACTOR_MAX,
+    MAX_SPREAD,
+    check_spread,
+    reweight_demand,
+    volume_factor,
+    with_headroom,
+)
 from amodjax.core.demand import MAX_RATE, PoissonPlan, exact_rate_limit, poisson_terms
 from amodjax.core.scenario import demand_profile, pad, stack
 
@@ -98,3 +106,15 @@ def test_without_headroom_the_largest_rates_are_capped_at_what_the_sampler_draws
     assert max(capped) <= limit < FACTOR_MAX * float(np.asarray(CITY.demand_rate).max())
     assert max(capped) == pytest.approx(limit)  # a wide spread reaches the cap
     assert exact_rate_limit(PoissonPlan(CITY.poisson.terms, True)) == MAX_RATE  # the rejection sampler: any rate
+
+
+def test_the_largest_spread_taken_gives_finite_rates_and_a_larger_one_is_refused():
+    """At MAX_SPREAD every reweighted rate is finite (past ~22 float32 overflows into NaN); beyond it, refused."""
+    city = with_headroom(CITY)
+    for k in range(64):
+        new = reweight_demand(jax.random.key(k), city, MAX_SPREAD, MAX_SPREAD)
+        assert np.isfinite(np.asarray(new.demand_rate)).all() and np.isfinite(np.asarray(new.expected_revenue)).all()
+    assert check_spread("spread", MAX_SPREAD) == MAX_SPREAD
+    for bad in (-1e-9, MAX_SPREAD * 1.01, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match=r"spread must be in \[0, 10\]"):
+            check_spread("spread", bad)
