@@ -150,7 +150,13 @@ def main() -> None:
     t0 = time.perf_counter()
     rows, bracket = [], {}
     for city in args.cities:
-        if not args.report_only:
+        if args.report_only:  # a table without its learned rows would replace the committed one
+            missing = [args.runs / f"{city}_{kind}" for kind in kinds(city)
+                       if not (args.runs / f"{city}_{kind}" / "summary.json").exists()]
+            if missing:
+                p.error(f"{missing[0]} holds no finished run: --report-only rebuilds the table from the runs in "
+                        "--runs; run without it to train them")
+        else:
             train_all(city, args)
             evaluate_all(city, args)
         city_rows = summarise(city, args)

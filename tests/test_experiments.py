@@ -319,3 +319,12 @@ def test_zero_shot_pairs_each_transferred_run_with_the_target_trained_one_both_w
     table = (tmp_path / "results" / f"{name}.md").read_text()
     assert "`train.py --demand-spread 1`" in table and "`train.py --val-demand-spread 0.5`" in table
     assert "--demand-spread 1.0 --val-demand-spread 0.5" in table and "(4.0 min training)" in table
+
+
+def test_paper_tables_report_only_refuses_runs_that_are_not_there(tmp_path, monkeypatch, capsys):
+    """A table rebuilt without its learned rows would silently replace the committed one."""
+    table = EXPERIMENTS / "results" / "paper_tables.json"
+    before = table.read_bytes() if table.exists() else None
+    err = _refused(monkeypatch, capsys, "paper_tables", "--runs", str(tmp_path), "--report-only")
+    assert f"{tmp_path / 'nyc4x4_gcn'} holds no finished run" in err
+    assert (table.read_bytes() if table.exists() else None) == before
