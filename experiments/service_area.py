@@ -49,7 +49,11 @@ SOLVER = "pd"  # exact, and ~2.5x faster than the default ssp at 64 regions (RES
 
 def train_run(city: str, out: Path, features: str, episodes: int, args) -> Path:
     """A2C-GNN on ``city`` with seeds 0 .. args.seeds - 1 into ``out`` (``--report-only``: the run already there)."""
-    if not args.report_only:
+    if args.report_only:  # before any evaluation: nothing to report without the runs
+        if not (out / "summary.json").exists():
+            raise SystemExit(f"{out} holds no finished run: --report-only evaluates the runs in --runs; run "
+                             "without it to train them")
+    else:
         rc = train.main(["--scenario", city, "--solver", SOLVER, "--features", features, "--episodes", str(episodes),
                          "--seeds", str(args.seeds), "--out", str(out), "--overwrite", "--no-progress"])
         if rc != 0:

@@ -328,3 +328,12 @@ def test_paper_tables_report_only_refuses_runs_that_are_not_there(tmp_path, monk
     err = _refused(monkeypatch, capsys, "paper_tables", "--runs", str(tmp_path), "--report-only")
     assert f"{tmp_path / 'nyc4x4_gcn'} holds no finished run" in err
     assert (table.read_bytes() if table.exists() else None) == before
+
+
+@pytest.mark.parametrize("script, run", [("service_area", "paper/inner4x4"), ("irregular", "paper")])
+def test_report_only_without_the_runs_stops_before_any_evaluation(script, run, tmp_path, monkeypatch):
+    main = _import_experiment(monkeypatch, script).main
+    monkeypatch.setattr(sys, "argv", [f"{script}.py", "--runs", str(tmp_path), "--report-only"])
+    with pytest.raises(SystemExit, match=f"{tmp_path / run} holds no finished run"):
+        main()
+    assert not list(tmp_path.iterdir())  # no baseline sweep was run or written
