@@ -47,7 +47,11 @@ EVAL_SEED = 1_000_000  # train.py's held-out evaluation demand seeds
 
 def train_run(name: str, cities: list[str], episodes: int, batch: int, args, init: Path | None = None) -> Path:
     out = args.runs / name
-    if not args.report_only:
+    if args.report_only:
+        if not (out / "summary.json").exists():
+            raise SystemExit(f"{out} holds no finished run: --report-only evaluates the runs in --runs; run "
+                             "without it to train them")
+    else:
         again = "--resume" if args.resume and (out / "seed_0" / checkpoint.LAST).exists() else "--overwrite"
         rc = train.main(["--scenario", *cities, "--solver", "pd", "--features", args.features,
                          "--episodes", str(episodes), "--seeds", str(args.seeds), "--batch", str(batch),

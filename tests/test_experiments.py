@@ -330,7 +330,8 @@ def test_paper_tables_report_only_refuses_runs_that_are_not_there(tmp_path, monk
     assert (table.read_bytes() if table.exists() else None) == before
 
 
-@pytest.mark.parametrize("script, run", [("service_area", "paper/inner4x4"), ("irregular", "paper")])
+@pytest.mark.parametrize("script, run", [("service_area", "paper/inner4x4"), ("irregular", "paper"),
+                                         ("granularity", "single_4x4")])
 def test_report_only_without_the_runs_stops_before_any_evaluation(script, run, tmp_path, monkeypatch):
     main = _import_experiment(monkeypatch, script).main
     monkeypatch.setattr(sys, "argv", [f"{script}.py", "--runs", str(tmp_path), "--report-only"])
