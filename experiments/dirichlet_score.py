@@ -10,6 +10,8 @@ gradient) and how often the region's sampled share is exactly 0 in float32.
 
 from __future__ import annotations
 
+import argparse
+
 import jax
 import jax.numpy as jnp
 
@@ -32,6 +34,7 @@ def score_stats(alpha_i: float, floor: float) -> tuple[float, float, float]:
 
 
 def main() -> None:
+    argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter).parse_args()
     print("| floor | alpha_i | mean score | std score | P(share == 0) |\n|---|---|---|---|---|")
     for floor, alphas in ((0.0, (100, 10, 3, 1, 0.3, 0.1, 0.03, 0.01, 1e-3)), (1.0, (100, 10, 3, 1.5, 1.01))):
         for a in alphas:

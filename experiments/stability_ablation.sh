@@ -9,6 +9,10 @@
 # checkpoint, the final validation relative to the best, and the lowest concentration the last
 # 500 updates saw (a collapsed region sits near 0).   DATA=../shared/data bash experiments/stability_ablation.sh
 set -euo pipefail
+if [ $# -gt 0 ]; then  # no options: --help (or anything else) shows the comment above instead of training
+  sed -n '2,/^set -euo/p' "$0" | sed '$d'
+  case "$1" in -h|--help) exit 0 ;; *) echo "$(basename "$0") takes no arguments (environment: DATA, PY)" >&2; exit 2 ;; esac
+fi
 cd "$(dirname "$0")/.."
 DATA=${DATA:-../shared/data}
 PY=${PY:-.venv/bin/python}
