@@ -29,6 +29,7 @@ import numpy as np
 
 import amodjax
 from amodjax.agents.a2c import A2C, A2CConfig
+from amodjax.cli.options import positive_int
 from amodjax.core.actions import desired_counts
 from amodjax.core.demand import episode_requests
 from amodjax.core.env import matching_step, observe
@@ -135,18 +136,19 @@ def plot(rows: list[dict], path: Path) -> None:
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--stations", type=int, nargs="+", default=[16, 64, 144, 256, 400])
-    p.add_argument("--mpc-horizon", type=int, default=30)
+    p.add_argument("--stations", type=positive_int, nargs="+", default=[16, 64, 144, 256, 400])
+    p.add_argument("--mpc-horizon", type=positive_int, default=30)
     p.add_argument("--mpc-time-limit", type=float, default=120.0, help="seconds per MPC-standard solve")
-    p.add_argument("--repeats", type=int, default=20)
+    p.add_argument("--repeats", type=positive_int, default=20)
     p.add_argument("--out", type=Path, default=ROOT / "experiments" / "results" / "decision_time")
     args = p.parse_args()
+    for stations in args.stations:  # all checked before the first measurement
+        if round(stations ** 0.5) ** 2 != stations:
+            p.error(f"--stations {stations} is not a square (gridGxG cities)")
     t_start = time.perf_counter()
     rows = []
     for stations in args.stations:
         g = int(round(stations ** 0.5))
-        if g * g != stations:
-            raise SystemExit(f"--stations {stations} is not a square (gridGxG cities)")
         env, scenario, key, matched, state, requests_of = city_state(g)
         row = {"stations": stations, "city": f"grid{g}x{g}",
                **a2c_decision_ms(env, scenario, key, matched, args.repeats),

@@ -16,6 +16,7 @@ import jax
 import numpy as np
 
 from amodjax.cities.city_json import load_city
+from amodjax.cli.options import positive_int
 from amodjax.policies.mpc import MPCConfig, mpc_episodes
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -24,8 +25,8 @@ ROOT = Path(__file__).resolve().parents[1]
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--data-dir", type=Path, default=ROOT.parent / "shared" / "data")
-    p.add_argument("--episodes", type=int, default=4)
-    p.add_argument("--horizons", type=int, nargs="+", default=[10, 20, 30, 60])
+    p.add_argument("--episodes", type=positive_int, default=4)
+    p.add_argument("--horizons", type=positive_int, nargs="+", default=[10, 20, 30, 60])
     args = p.parse_args()
     scenario = load_city(args.data_dir / "scenario_nyc4x4_reconstructed.json", 0.5, 7, 3, 0.5, 60)
     keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.key(100), i))(np.arange(args.episodes))

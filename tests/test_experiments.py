@@ -338,3 +338,13 @@ def test_report_only_without_the_runs_stops_before_any_evaluation(script, run, t
     with pytest.raises(SystemExit, match=f"{tmp_path / run} holds no finished run"):
         main()
     assert not list(tmp_path.iterdir())  # no baseline sweep was run or written
+
+
+@pytest.mark.parametrize("script, args, message", [
+    ("decision_time", ["--stations", "0"], "argument --stations: must be an integer >= 1, got 0"),
+    ("decision_time", ["--stations", "16", "-4"], "argument --stations: must be an integer >= 1, got -4"),
+    ("decision_time", ["--stations", "16", "15"], "--stations 15 is not a square"),
+    ("mpc_horizon", ["--horizons", "0"], "argument --horizons: must be an integer >= 1, got 0"),
+])
+def test_counts_that_are_not_positive_are_refused_before_any_measurement(script, args, message, monkeypatch, capsys):
+    assert message in _refused(monkeypatch, capsys, script, *args)

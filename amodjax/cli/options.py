@@ -24,6 +24,17 @@ def seed_arg(text: str) -> int:
     return value
 
 
+def positive_int(text: str) -> int:
+    """An argparse type: an integer >= 1 (a count: episodes, repeats, a horizon, stations)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be an integer >= 1, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be an integer >= 1, got {value}")
+    return value
+
+
 FEATURES_METAVAR = "{" + ",".join(f.replace("_", "-") for f in FEATURES) + "}"  # as --help spells them
 
 
