@@ -28,7 +28,9 @@ import jax
 import numpy as np
 
 from amodjax.cities import load_scenario
+from amodjax.cli.options import positive_int
 from amodjax.core.env import AMoDEnv
+from amodjax.core.scenario import ScenarioError
 from amodjax.eval.evaluation import evaluate_policy
 from amodjax.policies.cql import TRAINING_SEED, CQLConfig, cql_policy, learn_cql, non_ed_share
 from amodjax.policies.heuristics import equal_distribution
@@ -52,10 +54,13 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--data-dir", type=Path, default=ROOT.parent / "shared" / "data")
     p.add_argument("--scenario", default="nyc_brooklyn")
-    p.add_argument("--seeds", type=int, default=3)
+    p.add_argument("--seeds", type=positive_int, default=3)
     p.add_argument("--only", nargs="*", choices=sorted(SETTINGS))
     args = p.parse_args()
-    scenario = load_scenario(args.scenario, data_dir=args.data_dir)
+    try:
+        scenario = load_scenario(args.scenario, data_dir=args.data_dir)
+    except ScenarioError as e:
+        p.error(f"--scenario: {e}")
     env = AMoDEnv()
     ed = evaluate_policy(env, equal_distribution, scenario, EVAL_EPISODES, EVAL_EPISODES, EVAL_SEED)
     ed_reward = float(np.mean(ed["per_episode"]["reward"]))

@@ -40,6 +40,7 @@ from amodjax.cities import load_scenario
 from amodjax.cli.train import VALIDATED, make_rollouts
 from amodjax.core.env import AMoDEnv, EnvConfig
 from amodjax.core.episode import episode_keys
+from amodjax.core.scenario import ScenarioError
 
 RULES = {  # name -> how the tables describe it
     "trained": "the cities trained on, as they are (default)",
@@ -114,13 +115,18 @@ def main() -> None:
     p.add_argument("--results-dir", type=Path, default=RESULTS, help="where the .md and .json go")
     args = p.parse_args()
     start = time.perf_counter()
+    if not args.run.is_dir():
+        p.error(f"--run {args.run} is not a directory")
     seed_dirs = sorted(args.run.glob("seed_*"), key=lambda d: int(d.name.split("_")[1]))
     if len(seed_dirs) < 2:
         p.error(f"{args.run} holds no run of several seeds (seed_<s>/): train with --seeds K >= 2")
     summary = json.loads((seed_dirs[0] / "summary.json").read_text())
     if args.target in summary["cities"] or args.target in summary["config"]["validation"].get("scenarios", []):
         p.error(f"--target {args.target} was trained or validated on: pick a city the run never saw")
-    target = load_scenario(args.target, data_dir=args.data_dir)
+    try:
+        target = load_scenario(args.target, data_dir=args.data_dir)
+    except ScenarioError as e:
+        p.error(f"--target: {e}")
     try:
         kept = [(d, *kept_policies(d)) for d in seed_dirs]
     except FileNotFoundError as e:

@@ -345,6 +345,8 @@ def test_report_only_without_the_runs_stops_before_any_evaluation(script, run, t
     ("decision_time", ["--stations", "16", "-4"], "argument --stations: must be an integer >= 1, got -4"),
     ("decision_time", ["--stations", "16", "15"], "--stations 15 is not a square"),
     ("mpc_horizon", ["--horizons", "0"], "argument --horizons: must be an integer >= 1, got 0"),
+    ("model_selection", ["--run", "/nonexistent", "--target", "rome"], "--run /nonexistent is not a directory"),
+    ("cql_study", ["--scenario", "atlantis"], "--scenario: unknown scenario 'atlantis'"),
 ])
-def test_counts_that_are_not_positive_are_refused_before_any_measurement(script, args, message, monkeypatch, capsys):
+def test_bad_counts_runs_and_cities_are_refused_before_any_measurement(script, args, message, monkeypatch, capsys):
     assert message in _refused(monkeypatch, capsys, script, *args)
