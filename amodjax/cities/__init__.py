@@ -44,16 +44,22 @@ def available_scenarios() -> list[str]:
 
 def parse_subcity(spec: str, name: str) -> tuple[list[int] | None, int | None]:
     """``"18-21,26;knn=3"`` -> ``([18, 19, 20, 21, 26], 3)``; ``None`` for every region / the induced graph."""
-    regions, knn = None, None
+    regions, knn, selected = None, None, ""
     for part in (p.strip() for p in spec.split(";")):
         if part.startswith("knn="):
             value = part.removeprefix("knn=")
             if not value.isdigit() or int(value) < 1:
                 raise ScenarioError(f"'{name}': knn must be an integer >= 1, got '{value}'")
+            if knn is not None:
+                raise ScenarioError(f"'{name}': knn given twice; give it once (NAME[REGIONS;knn=K])")
             knn = int(value)
+        elif part and selected:
+            raise ScenarioError(f"'{name}': two region selections ('{selected}', '{part}'); give one list, "
+                                "separated by commas (NAME[0-3,5-8])")
         elif part == "all":
-            regions = None
+            selected = part
         elif part:
+            selected = part
             regions = []
             for item in (i.strip() for i in part.split(",")):
                 lo, dash, hi = item.partition("-")

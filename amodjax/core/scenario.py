@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import functools
 import os
+import warnings
 from collections.abc import Sequence
 
 import jax
@@ -145,7 +146,8 @@ def edges_adjacency(n: int, edges: Sequence[tuple[int, int]]) -> np.ndarray:
 
 
 def knn_adjacency(travel_time: np.ndarray, k: int) -> np.ndarray:
-    """Symmetric graph with self-loops linking each region to its ``k`` nearest by travel time.
+    """Symmetric graph with self-loops linking each region to its ``k`` nearest by travel time (``k >= N - 1``:
+    every pair, the complete graph).
 
     Distance is the mean of both directions of ``travel_time`` (N, N), so it needs no map
     coordinates (cities read from JSON have none); ties go to the lower region index.
@@ -359,6 +361,11 @@ def select_regions(scenario: Scenario, regions: Sequence[int], source: str = "se
     f = _host_fields(scenario)
     sub = np.ix_(idx, idx)
     adjacency = f["adjacency"][sub] if knn is None else knn_adjacency(f["rebalancing_time"][sub], knn)
+    alone = np.flatnonzero((adjacency > 0).sum(1) <= 1)  # only its self-loop: the GCN passes it nothing
+    if knn is None and idx.size > 1 and alone.size:
+        warnings.warn(f"{source}: region {int(idx[alone[0]])} (and {alone.size - 1} more) has no neighbour in the "
+                      "induced graph of the selection; add ;knn=K to link each region to its K nearest",
+                      stacklevel=2)
     return make_scenario(
         demand_rate=f["demand_rate"][:, idx][:, :, idx], price=f["price"][:, idx][:, :, idx],
         trip_time=f["trip_time"][:, idx][:, :, idx], rebalancing_time=f["rebalancing_time"][sub],

@@ -33,8 +33,11 @@ def test_a_disjoint_selection_with_knn_has_every_region_connected():
     corners = load_scenario("field8x8[0,7,56,63;knn=1]")
     a = to_numpy(corners)["adjacency"]
     assert a.shape == (4, 4) and (a.sum(1) >= 2).all()  # self-loop plus at least one neighbour
-    induced = to_numpy(load_scenario("field8x8[0,7,56,63]"))["adjacency"]
+    with pytest.warns(UserWarning, match=r"region 0 \(and 3 more\) has no neighbour .* add ;knn=K"):
+        induced = to_numpy(load_scenario("field8x8[0,7,56,63]"))["adjacency"]
     np.testing.assert_array_equal(induced, np.eye(4))  # far apart: no grid edges between them
+    complete = to_numpy(load_scenario("field8x8[0,1,2;knn=5]"))["adjacency"]  # k >= N - 1: every pair
+    np.testing.assert_array_equal(complete, np.ones((3, 3)))
     whole = load_scenario("grid4x4[all;knn=2]")
     assert whole.num_regions == 16
 
@@ -51,6 +54,9 @@ def test_parse_subcity():
     ("field8x8[0,1;knn=0]", "knn must be an integer >= 1"),
     ("field8x8[0,64]", "unknown region 64"),
     ("field8x8[2,2]", "duplicate"),
+    ("field8x8[0-3;5-8]", r"two region selections \('0-3', '5-8'\)"),
+    ("field8x8[all;0,1]", "two region selections"),
+    ("field8x8[0-3;knn=2;knn=3]", "knn given twice"),
     ("nowhere[0,1]", "unknown scenario 'nowhere'"),
 ])
 def test_bad_subcity_names_are_refused(name, message):
