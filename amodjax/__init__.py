@@ -18,6 +18,7 @@ checkpoints, the registry), ``agents`` (networks, Dirichlet policy, A2C, checkpo
 from __future__ import annotations
 
 import dataclasses
+import inspect
 
 from amodjax import policies, solvers
 from amodjax.cities import available_scenarios, load_scenario
@@ -30,6 +31,7 @@ from amodjax.solvers import RebalancingSolver
 __version__ = "0.1.0"
 
 ENV_OPTIONS = tuple(f.name for f in dataclasses.fields(EnvConfig) if f.name != "solver")  # make()'s, by name
+SCENARIO_OPTIONS = tuple(p for p in inspect.signature(load_scenario).parameters if p != "name")
 
 
 def make(name: str = "grid4x4", *, solver: str | RebalancingSolver = "auto", **options) -> tuple[AMoDEnv, Scenario]:
@@ -40,7 +42,13 @@ def make(name: str = "grid4x4", *, solver: str | RebalancingSolver = "auto", **o
     the environment's (every field of :class:`EnvConfig` but the solver: ``matching_objective``,
     ``features``, ``lookahead``, ...); ``solver`` is a backend name or a :class:`RebalancingSolver`.
     """
+    unknown = sorted(set(options) - set(ENV_OPTIONS) - set(SCENARIO_OPTIONS))
+    if unknown:
+        raise TypeError(f"make() got unknown option(s) {unknown}: the scenario's are {list(SCENARIO_OPTIONS)}, "
+                        f"the environment's {list(ENV_OPTIONS)}")
     env_options = {k: options.pop(k) for k in ENV_OPTIONS if k in options}
+    if isinstance(env_options.get("features"), str):  # also as the command line spells it ("scale-free")
+        env_options["features"] = env_options["features"].replace("-", "_")
     solver = RebalancingSolver(backend=solver) if isinstance(solver, str) else solver
     scenario = load_scenario(name, **options)
     return AMoDEnv(EnvConfig(solver=solver, **env_options)), scenario

@@ -65,6 +65,7 @@ def test_front_door_makes_rolls_out_and_evaluates():
     assert env.config.lookahead == 4 and scenario.steps == 3
     other, _ = amodjax.make("grid2x2", features="scale_free", demand_balance=True)  # every environment field
     assert (other.config.features, other.config.demand_balance) == ("scale_free", True)
+    assert amodjax.make("grid2x2", features="scale-free")[0].config.features == "scale_free"  # the CLI's spelling
     infos = amodjax.rollout(env, amodjax.policies.equal_distribution, jax.random.key(0), scenario)
     assert infos["reward"].shape == (3,) and np.all(np.asarray(infos["fleet"]) == int(scenario.initial_idle.sum()))
     result = amodjax.evaluate("ed", env, scenario, episodes=3, batch=3, seed=1)
@@ -83,5 +84,5 @@ def test_front_door_errors_name_the_problem():
         amodjax.make("nowhere")
     with pytest.raises(ValueError, match="unknown rebalancing backend 'simplex'"):
         amodjax.make("grid2x2", solver="simplex")
-    with pytest.raises(TypeError):
+    with pytest.raises(TypeError, match=r"make\(\) got unknown option\(s\) \['lookahaed'\]: the scenario's are "):
         amodjax.make("grid2x2", lookahaed=3)

@@ -11,6 +11,14 @@ from amodjax.cli import train
 from amodjax.cli.interrupt import StopRequest
 
 
+@pytest.fixture(autouse=True)
+def python_default_ctrl_c():
+    """Ctrl-C as an interactive Python has it (pytest-xdist's workers ignore SIGINT, and StopRequest then stays out)."""
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    yield
+    signal.signal(signal.SIGINT, previous)
+
+
 def _ctrl_c():
     os.kill(os.getpid(), signal.SIGINT)
 
@@ -29,6 +37,12 @@ def test_a_disabled_request_leaves_ctrl_c_as_it_was():
     with StopRequest("unused", enabled=False) as stop, pytest.raises(KeyboardInterrupt):
         _ctrl_c()
     assert not stop.requested
+
+
+def test_a_handler_someone_else_installed_is_left_alone():
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # e.g. a background job, or pytest-xdist's worker
+    with StopRequest("unused"):
+        assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN
 
 
 ARGS = ["--scenario", "grid2x2", "--steps", "4", "--episodes", "16", "--batch", "2", "--updates-per-call", "2",
