@@ -17,7 +17,8 @@ of the best and the last checkpoint against equal distribution on held-out deman
 Several cities (``--scenario A B ...``: presets, files and synthetic cities, mixed; one
 episode length): they are padded to a common number of regions and stacked, and episode ``i``
 of update ``u`` runs on city ``(u * batch + i) mod C`` (round-robin: equal shares), all under one
-compiled function.  ``log.csv`` gains a ``reward:<city>`` column per city, ``validation.csv`` a
+compiled function.  ``log.csv`` gains a ``reward:<city>`` column per city (``nan`` in an update with
+no episode of that city, when ``--batch`` is smaller than the number of cities), ``validation.csv`` a
 ``gain_vs_ed_pct:<city>`` column; validations are scored by the mean over the cities of the
 reward gain vs ED, and ``summary.json``'s ``final_eval.by_city`` holds each city's evaluation.
 
@@ -256,7 +257,14 @@ def warm_start(state, paths: list[Path], config: A2CConfig, env: AMoDEnv):
             raise ValueError(f"--init {path} was trained with another network or observation (checkpoint vs "
                              f"now): {'; '.join(diff)}")
         fresh = _seed_slice(state, i)
-        seeded.append(fresh.replace(params=checkpoint.load_params(path, fresh.params)))
+        try:
+            seeded.append(fresh.replace(params=checkpoint.load_params(path, fresh.params)))
+        except ValueError as e:
+            if config.network == "gcn":
+                raise
+            trained_n = meta.get("num_regions")
+            raise ValueError(f"--init: {e}: an {config.network}'s weights are sized to its city (this checkpoint's "
+                             f"has {trained_n} regions); only a gcn's fit any city") from None
     return _stack(seeded)
 
 
@@ -637,6 +645,8 @@ def report(args, run: Run, rollouts, last_actor, best_actor, train_wall: float, 
     summaries = []
     for i, (s, d) in enumerate(zip(seeds, dirs, strict=True)):
         history = [(int(r["update"]), float(r["reward"])) for r in vals[i]]
+        # the best as validation.csv rounds it, as the history: a last policy that is the best is 0% from it
+        best_reward = dict(history).get(best[i]["update"], best[i]["reward"])
         if len(run.names) == 1:
             final = {**by_city[run.names[0]][i], **common}
         else:  # the mean gain over the cities, and each city's evaluation
@@ -655,7 +665,7 @@ def report(args, run: Run, rollouts, last_actor, best_actor, train_wall: float, 
                            "best_gain_vs_ed_pct": best[i]["gain_vs_ed_pct"],
                            "last_reward": history[-1][1],
                            "last_within_pct_of_best":
-                               100 * (history[-1][1] - best[i]["reward"]) / abs(best[i]["reward"]),
+                               100 * (history[-1][1] - best_reward) / abs(best_reward),
                            "history": history},
             "final_eval": final,
         }

@@ -311,6 +311,9 @@ def test_resume_after_an_interruption_reproduces_the_uninterrupted_run(tmp_path)
     assert summary["episodes"] == 16 and {"policy", "last", "ed"} <= summary["final_eval"].keys()
     best = max(vals, key=lambda r: float(r["reward"]))
     assert summary["validation"]["best_update"] == int(best["update"])
+    # from the rewards as validation.csv has them, so a last policy that is the best is exactly 0% from it
+    assert summary["validation"]["last_within_pct_of_best"] == pytest.approx(
+        100 * (float(vals[-1]["reward"]) - float(best["reward"])) / abs(float(best["reward"])), rel=1e-9, abs=1e-12)
     target = make_train(TINY, AMoDEnv())[1](jax.random.key(0), CITY)
     for name in (checkpoint.LAST, checkpoint.BEST):
         a, meta = checkpoint.load(full / name, target)

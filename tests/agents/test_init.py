@@ -94,3 +94,13 @@ def test_resume_refuses_a_run_with_another_start(source, capsys):
     rc = train.main(["--scenario", "grid2x2", *BASE, "--seeds", "2", "--init", str(source / "seed_0"),
                      "--out", str(source), "--resume"])
     assert rc == 2 and f"init: None vs '{source / 'seed_0'}'" in capsys.readouterr().err
+
+
+def test_an_mlp_started_on_a_city_of_another_size_is_told_why_it_does_not_fit(tmp_path, capsys):
+    src = tmp_path / "mlp"
+    assert train.main(["--scenario", "grid2x2", *BASE, "--network", "mlp", "--out", str(src)]) == 0
+    rc = train.main(["--scenario", "grid2x3", *BASE, "--network", "mlp", "--init", str(src),
+                     "--out", str(tmp_path / "ft")])
+    err = capsys.readouterr().err
+    assert rc == 2 and "its parameters do not fit this network" in err
+    assert "an mlp's weights are sized to its city (this checkpoint's has 4 regions); only a gcn's fit any city" in err
