@@ -33,7 +33,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-from zero_shot import reuse_compilations, seeds_arg
+from zero_shot import require_finished, reuse_compilations, seeds_arg
 
 from amodjax.agents import checkpoint
 from amodjax.cli import evaluate, train
@@ -48,16 +48,13 @@ EVAL_SEED = 1_000_000  # train.py's held-out evaluation demand seeds
 def train_run(name: str, cities: list[str], episodes: int, batch: int, args, init: Path | None = None) -> Path:
     out = args.runs / name
     if args.report_only:
-        if not (out / "summary.json").exists():
-            raise SystemExit(f"{out} holds no finished run: --report-only evaluates the runs in --runs; run "
-                             "without it to train them")
-    else:
-        again = "--resume" if args.resume and (out / "seed_0" / checkpoint.LAST).exists() else "--overwrite"
-        rc = train.main(["--scenario", *cities, "--solver", "pd", "--features", args.features,
-                         "--episodes", str(episodes), "--seeds", str(args.seeds), "--batch", str(batch),
-                         *(["--init", str(init)] if init else []), "--out", str(out), again, "--no-progress"])
-        if rc != 0:
-            raise SystemExit(f"training {name} failed with exit code {rc}")
+        return require_finished(out)
+    again = "--resume" if args.resume and (out / "seed_0" / checkpoint.LAST).exists() else "--overwrite"
+    rc = train.main(["--scenario", *cities, "--solver", "pd", "--features", args.features,
+                     "--episodes", str(episodes), "--seeds", str(args.seeds), "--batch", str(batch),
+                     *(["--init", str(init)] if init else []), "--out", str(out), again, "--no-progress"])
+    if rc != 0:
+        raise SystemExit(f"training {name} failed with exit code {rc}")
     return out
 
 

@@ -32,7 +32,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-from zero_shot import EVAL_EPISODES, EVAL_SEED, WITHIN_PCT, reuse_compilations, seeds_arg, spread
+from zero_shot import EVAL_EPISODES, EVAL_SEED, WITHIN_PCT, require_finished, reuse_compilations, seeds_arg, spread
 from zero_shot import gain as pct
 
 from amodjax.cli import evaluate, train
@@ -49,15 +49,12 @@ SOLVER = "pd"  # exact, and ~2.5x faster than the default ssp at 64 regions (RES
 
 def train_run(city: str, out: Path, features: str, episodes: int, args) -> Path:
     """A2C-GNN on ``city`` with seeds 0 .. args.seeds - 1 into ``out`` (``--report-only``: the run already there)."""
-    if args.report_only:  # before any evaluation: nothing to report without the runs
-        if not (out / "summary.json").exists():
-            raise SystemExit(f"{out} holds no finished run: --report-only evaluates the runs in --runs; run "
-                             "without it to train them")
-    else:
-        rc = train.main(["--scenario", city, "--solver", SOLVER, "--features", features, "--episodes", str(episodes),
-                         "--seeds", str(args.seeds), "--out", str(out), "--overwrite", "--no-progress"])
-        if rc != 0:
-            raise SystemExit(f"training on {city} ({features}) failed with exit code {rc}")
+    if args.report_only:
+        return require_finished(out)
+    rc = train.main(["--scenario", city, "--solver", SOLVER, "--features", features, "--episodes", str(episodes),
+                     "--seeds", str(args.seeds), "--out", str(out), "--overwrite", "--no-progress"])
+    if rc != 0:
+        raise SystemExit(f"training on {city} ({features}) failed with exit code {rc}")
     return out
 
 

@@ -101,6 +101,15 @@ def check_budget(out: Path, episodes: int, returns: str = "episode", demand_spre
     return out
 
 
+def require_finished(out: Path) -> Path:
+    """``out`` if it holds a finished run (its ``summary.json``); for ``--report-only``, a SystemExit naming it if
+    not, before any evaluation."""
+    if not (out / "summary.json").exists():
+        raise SystemExit(f"{out} holds no finished run: --report-only evaluates the runs in --runs; run without it "
+                         "to train them")
+    return out
+
+
 def check_demand_spread(parser: argparse.ArgumentParser, demand_spread: float, option: str = "--demand-spread") -> None:
     """``--demand-spread`` (or ``option``): in ``[0, MAX_SPREAD]`` (:func:`amodjax.core.augment.check_spread`), or the
     parser's error (exit status 2)."""
