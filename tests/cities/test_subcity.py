@@ -62,3 +62,13 @@ def test_parse_subcity():
 def test_bad_subcity_names_are_refused(name, message):
     with pytest.raises(ScenarioError, match=message):
         load_scenario(name)
+
+
+def test_a_one_region_subcity_is_a_city_where_every_policy_is_ed():
+    # Legal if useless: nothing can be rebalanced, so a random policy earns exactly what ED does, at no cost.
+    import amodjax
+    env, one = amodjax.make("grid4x4[5]")
+    assert one.num_regions == 1
+    ed, rand = (amodjax.evaluate(p, env, one, episodes=4, batch=4)["per_episode"] for p in ("ed", "random"))
+    np.testing.assert_array_equal(rand["reward"], ed["reward"])
+    assert (ed["rebalancing_cost"] == 0).all() and (ed["served_demand"] > 0).any()
