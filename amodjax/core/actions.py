@@ -42,7 +42,14 @@ def desired_counts(action: jax.Array, idle: jax.Array, mask: jax.Array) -> jax.A
     # exact share must floor to itself.  Without it equal distribution over 14 regions with 1,400
     # vehicles desires 99 per region when the action is computed at run time (1/14 renormalised
     # sums to just above 1), 100 when XLA folds it as a constant, and the reference's float64: 100.
-    desired = jnp.floor(share * (1 + 4 * jnp.finfo(jnp.float32).eps)).astype(jnp.int32)
+    bump, tolerance = 4 * jnp.finfo(jnp.float32).eps, 0.5 / jnp.maximum(mask.sum(), 1)
+    # Past ~2**20 / N vehicles per region four ulps exceed 1/N, how far below an integer ED's exact share
+    # can sit (16,000,003 vehicles over 4 regions desired 3,999,997-4,000,002, not 4,000,000).  There a share
+    # is taken as whole only within 0.5/N of it: ED's floors then stay within one vehicle of float64's up to
+    # 2**24.  Below, the four ulps as before, bit for bit.
+    fraction = share - jnp.floor(share)
+    near_whole = jnp.floor(share) + (1 - fraction <= tolerance)
+    desired = jnp.where(bump * share <= tolerance, jnp.floor(share * (1 + bump)), near_whole).astype(jnp.int32)
     # float rounding can push the sum one over: take the excess from the largest entries
     excess = jnp.maximum(desired.sum() - total, 0)
     return desired - (jnp.arange(idle.shape[0]) == jnp.argmax(desired)) * excess

@@ -316,3 +316,20 @@ def test_an_exact_share_of_the_fleet_floors_to_itself_however_it_is_compiled(reg
         np.testing.assert_array_equal(at_run_time, total // regions)
         np.testing.assert_array_equal(folded, total // regions)
         assert int((1 / regions) * total) == total // regions  # the reference's arithmetic
+
+
+@pytest.mark.parametrize("regions", [2, 3, 4, 10, 14, 17])
+def test_ed_floors_stay_within_a_vehicle_of_float64_up_to_the_largest_fleet(regions):
+    """Past ~2**20 / N vehicles per region four float32 ulps exceed 1/N: ED's desired counts (the reference's
+    ``int((1 / N) * total)``) must still be right within one vehicle, and never sum above the fleet."""
+    mask = np.ones(regions, bool)
+    ed = jax.jit(lambda m, i: desired_counts(m.astype(np.float32) / m.sum(), i, m))
+    totals = np.random.default_rng(regions).integers(2**20, 2**24, 40).tolist() + [2**24 - 1, 16_000_003]
+    for total in totals:
+        idle = np.zeros(regions, np.int32)
+        idle[0] = total
+        desired = np.asarray(ed(mask, idle))
+        assert np.abs(desired - int((1 / regions) * total)).max() <= 1, (total, desired)
+        assert desired.sum() <= total
+    idle = np.array([4_000_000, 4_000_000, 4_000_000, 4_000_003], np.int32)
+    np.testing.assert_array_equal(desired_counts(np.full(4, 0.25, np.float32), idle, np.ones(4, bool)), 4_000_000)
