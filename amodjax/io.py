@@ -40,14 +40,27 @@ def atomic_write_text(path: Path, text: str) -> None:
 
 
 def check_writable(path: Path, what: str) -> None:
-    """Raise ``ValueError`` naming ``what`` now if ``path`` cannot be written later (before any computing)."""
+    """Raise ``ValueError`` naming ``what`` now if the file ``path`` cannot be written later (before any computing)."""
     path = Path(path)
     if path.is_dir():
         raise ValueError(f"{what} {path} is a directory, not a file")
-    parent = path.parent
-    while not parent.exists():
-        parent = parent.parent
-    if not parent.is_dir():
-        raise ValueError(f"{what} {path}: {parent} is a file, not a directory")
-    if not os.access(parent, os.W_OK | os.X_OK):
-        raise ValueError(f"{what} {path}: {parent} is not writable")
+    check_creatable(path.parent, what, path)
+
+
+def check_directory_writable(path: Path, what: str) -> None:
+    """Raise ``ValueError`` naming ``what`` now if files cannot be written in the directory ``path`` later
+    (it is a file, lies under one, or is not writable)."""
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise ValueError(f"{what} {path} is a file; it must be a directory")
+    check_creatable(path, what, path)
+
+
+def check_creatable(directory: Path, what: str, path: Path) -> None:
+    """``directory`` exists as a writable directory or can be created in the nearest one that does."""
+    while not directory.exists():
+        directory = directory.parent
+    if not directory.is_dir():
+        raise ValueError(f"{what} {path}: {directory} is a file, not a directory")
+    if not os.access(directory, os.W_OK | os.X_OK):
+        raise ValueError(f"{what} {path}: {directory} is not writable")

@@ -69,7 +69,7 @@ from amodjax.core.env import AMoDEnv, EnvConfig
 from amodjax.core.episode import ACTION_MODES, batch_rollout, episode_keys, episode_totals
 from amodjax.core.scenario import Scenario, ScenarioError, city, stack
 from amodjax.eval.evaluation import episode_sharding, summarize
-from amodjax.io import atomic_write_text
+from amodjax.io import atomic_write_text, check_directory_writable
 from amodjax.policies.heuristics import equal_distribution
 
 LOG_FIELDS = ["update", "episodes", "wall_s", "reward", "served_demand", "rebalancing_cost", "actor_loss",
@@ -408,8 +408,7 @@ def prepare(args: argparse.Namespace) -> Run:
     seeds = training_seeds(args)
     val_every = validation_interval(args, config)
     sharding = training_sharding(args.devices, config.batch)
-    if args.out.exists() and not args.out.is_dir():
-        raise ValueError(f"--out {args.out} is a file; it must be a directory (new or holding a run)")
+    check_directory_writable(args.out, "--out")  # (new or holding a run)
     for name in ("val_episodes", "eval_episodes", "max_updates"):
         if getattr(args, name) is not None and getattr(args, name) < 1:  # (--max-updates 0 would save nothing)
             raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
@@ -448,7 +447,23 @@ def prepare(args: argparse.Namespace) -> Run:
               [] if args.resume else existing, state, [[] for _ in seeds], [[] for _ in seeds],
               [{"reward": -np.inf, "gain_vs_ed_pct": -np.inf, "update": 0} for _ in seeds], [None for _ in seeds],
               0.0, held_out)
+    if args.resume:
+        check_resumed_seeds(out, seeds)
     return resume(run) if args.resume else run
+
+
+def check_resumed_seeds(out: Path, seeds: list[int]) -> None:
+    """``ValueError`` with the options that resume ``out`` when ``seeds`` are not the seeds it holds."""
+    held = sorted(int(d.name[5:]) for d in out.glob("seed_*")
+                  if d.name[5:].isdigit() and (d / checkpoint.LAST).exists())
+    if held and held != seeds:
+        again = f"--seeds {len(held)}" if held == list(range(len(held))) else f"--seed {' '.join(map(str, held))}"
+        raise ValueError(f"cannot resume: {out} holds the runs of seed(s) {', '.join(map(str, held))}, "
+                         f"not of {', '.join(map(str, seeds))}: resume them together with {again}, "
+                         f"or one alone with --out {out / 'seed_S'} --seed S")
+    if not held and len(seeds) > 1 and (out / checkpoint.LAST).exists():
+        raise ValueError(f"cannot resume: {out} holds the run of one seed ({checkpoint.LAST}): "
+                         "resume it with its --seed, not several")
 
 
 def resume(run: Run) -> Run:

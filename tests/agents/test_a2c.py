@@ -508,3 +508,26 @@ def test_validation_sets_reweighted_and_held_out_and_the_kept_policies(tmp_path,
         assert train.main(["--scenario", "grid2x2", "--steps", "4", "--episodes", "8", *extra,
                            "--out", str(tmp_path / "bad")]) == 2
         assert message in capsys.readouterr().err
+
+
+def test_an_out_directory_that_cannot_be_made_is_refused_before_any_work(tmp_path, capsys):
+    (tmp_path / "file").write_text("")
+    for out, message in ((tmp_path / "file" / "run", "file is a file, not a directory"),
+                         (tmp_path / "file", "file is a file; it must be a directory")):
+        assert train.main(["--scenario", "grid2x2", "--no-progress", "--out", str(out)]) == 2
+        assert message in capsys.readouterr().err
+
+
+def test_resuming_other_seeds_than_the_run_holds_says_which_to_give(tmp_path, capsys):
+    for s in (5, 6):  # the layout of a two-seed run (the check reads no checkpoint)
+        (tmp_path / "two" / f"seed_{s}").mkdir(parents=True)
+        (tmp_path / "two" / f"seed_{s}" / checkpoint.LAST).write_bytes(b"")
+    for seeds in ([5], [5, 6, 7]):
+        with pytest.raises(ValueError, match=r"holds the runs of seed\(s\) 5, 6.*together with --seed 5 6"):
+            train.check_resumed_seeds(tmp_path / "two", seeds)
+    train.check_resumed_seeds(tmp_path / "two", [5, 6])
+    (tmp_path / "one").mkdir()
+    (tmp_path / "one" / checkpoint.LAST).write_bytes(b"")
+    assert train.main(["--scenario", "grid2x2", "--steps", "4", "--seeds", "2", "--no-progress",
+                       "--out", str(tmp_path / "one"), "--resume"]) == 2
+    assert "holds the run of one seed" in capsys.readouterr().err
