@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import json
 import math
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -86,7 +87,7 @@ def city_arrays(
     if steps < 1:
         raise ScenarioError(f"{source}: the episode length T must be >= 1, got {steps}")
     nlat, nlon = data["nlat"], data["nlon"]
-    if not (isinstance(nlat, int) and isinstance(nlon, int) and nlat > 0 and nlon > 0):
+    if not all(isinstance(v, int) and not isinstance(v, bool) and v > 0 for v in (nlat, nlon)):
         raise ScenarioError(f"{source}: nlat and nlon must be positive integers, got {nlat!r}, {nlon!r}")
     n = nlat * nlon
     horizon = 2 * steps
@@ -120,6 +121,12 @@ def city_arrays(
             f"{source}: no demand between minute {start} and {start + steps * json_tstep} "
             f"(json_hr {json_hr}, json_tstep {json_tstep}, T {steps})"
         )
+    last = int(np.nonzero(rate[:steps].sum((1, 2)))[0][-1])
+    if last < steps - 1:  # as the reference: past the data, no requests; a longer T only pads the episode
+        empty = f"steps {last + 1}..{steps - 1}" if last + 2 < steps else f"step {last + 1}"
+        warnings.warn(f"{source}: the demand data ends at minute {start + (last + 1) * json_tstep} (json_hr {json_hr}, "
+                      f"json_tstep {json_tstep}): {empty} of every episode of T {steps} steps have no requests",
+                      UserWarning, stacklevel=2)
     has = rate > 0
     price = np.where(has, price_sum / np.where(has, rate, 1.0), 0.0)
     mean_time = np.where(has, time_sum / np.where(has, rate, 1.0), 0.0)
@@ -155,7 +162,8 @@ def city_arrays(
         if hr == fleet_hour:
             acc = a
     if acc is None:
-        raise ScenarioError(f"{source}: no totalAcc record for hour {fleet_hour} (the initial-fleet hour)")
+        raise ScenarioError(f"{source}: no totalAcc record for hour {fleet_hour}, the initial-fleet hour: json_hr "
+                            f"{json_hr} + round(json_tstep / 2 * T / 60) with json_tstep {json_tstep}, T {steps}")
     per_region = int(acc / n)
     if per_region < 1:
         raise ScenarioError(f"{source}: fleet of {acc} vehicles gives 0 per region for {n} regions")

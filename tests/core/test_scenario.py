@@ -83,7 +83,10 @@ def _broken(doc, mutate):
         (lambda d: d["rebTime"][0].update(destination=-1), "rebTime[0]: destination -1 is not a region id"),
         (lambda d: d.update(totalAcc=[{"hour": 19, "acc": 0}]), "0 per region"),
         (lambda d: d.update(totalAcc=[{"hour": 19, "acc": 1600.5}]), "a whole number of vehicles, got 1600.5"),
-        (lambda d: d.update(totalAcc=[{"hour": 3, "acc": 100}]), "no totalAcc record for hour 19"),
+        (lambda d: d.update(totalAcc=[{"hour": 3, "acc": 100}]),
+         "no totalAcc record for hour 19, the initial-fleet hour: json_hr 19 + round(json_tstep / 2 * T / 60) with "
+         "json_tstep 3, T 20"),
+        (lambda d: d.update(nlat=True), "nlat and nlon must be positive integers, got True"),  # not read as 1
         (lambda d: d.update(rebTime=[r for r in d["rebTime"] if not (r["origin"] == 0 and r["destination"] == 1)]),
          "no rebTime record for hour 19, origin 0, destination 1"),
         (lambda d: d.update(topology_graph=None), "'topology_graph' must be a list of"),
@@ -96,6 +99,14 @@ def test_malformed_file_names_file_record_and_problem(brooklyn_json, tmp_path, m
     with pytest.raises(ScenarioError) as err:
         load_city(path, 9, 19, 3, 0.5, 20)
     assert "bad.json" in str(err.value) and message in str(err.value)
+
+
+def test_an_episode_longer_than_the_demand_data_is_warned_about(data_dir):
+    # Brooklyn's requests span minutes 1140-1319, 60 steps of 3 minutes from json_hr 19
+    with pytest.warns(UserWarning, match=r"demand data ends at minute 1320 \(json_hr 19, json_tstep 3\): steps "
+                                         r"60\.\.69 of every episode of T 70 steps have no requests"):
+        load_city(data_dir / "scenario_nyc_brooklyn.json", 9, 19, 3, 0.5, 70)
+    load_city(data_dir / "scenario_nyc_brooklyn.json", 9, 19, 3, 0.5, 60)  # the data's whole window: no warning
 
 
 def test_a_city_too_big_for_memory_is_refused_before_allocating(monkeypatch):
