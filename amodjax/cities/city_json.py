@@ -34,6 +34,7 @@ from amodjax.core.scenario import (
     grid_adjacency,
     grid_coords,
     make_scenario,
+    warn_isolated,
 )
 
 REQUIRED_KEYS = ("nlat", "nlon", "demand", "rebTime", "totalAcc")
@@ -135,6 +136,7 @@ def city_arrays(
     reb = np.full((n, n), -1, np.int64)
     if not isinstance(data["rebTime"], list):
         raise ScenarioError(f"{source}: 'rebTime' must be a list of records")
+    first = {}  # (origin, destination) -> (index, reb_time) of its first record at json_hr
     for k, rec in enumerate(data["rebTime"]):
         where = f"{source}: rebTime[{k}]"
         hr, o, d, rt = _fields(rec, REB_FIELDS, where)
@@ -142,6 +144,10 @@ def city_arrays(
         if rt < 0:
             raise ScenarioError(f"{where}: negative reb_time {rt}")
         if hr == json_hr and o != d:
+            j, before = first.setdefault((o, d), (k, rt))
+            if before != rt:  # which of the two is meant is a guess
+                raise ScenarioError(f"{where}: reb_time {rt} for hour {hr}, origin {o}, destination {d}, but "
+                                    f"rebTime[{j}] gives {before}")
             reb[o, d] = max(int(round(rt / json_tstep)), 1)
     np.fill_diagonal(reb, 0)  # staying put is free (the reference graph has no self-loops)
     missing = np.argwhere(reb < 0)
@@ -178,6 +184,7 @@ def city_arrays(
             i, j = _fields(rec, ("i", "j"), where)
             edges.append((_region(i, n, "i", where), _region(j, n, "j", where)))
         adjacency = edges_adjacency(n, edges)
+        warn_isolated(adjacency, source, "in 'topology_graph'; add its edges, or leave the key out for the grid graph")
         angle = 2 * np.pi * np.arange(n) / n
         coords = np.stack([np.sin(angle), np.cos(angle)], -1)  # no geometry in the files
     else:

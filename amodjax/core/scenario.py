@@ -339,6 +339,15 @@ def _host_fields(s: Scenario) -> dict:
     )
 
 
+def warn_isolated(adjacency: np.ndarray, source: str, where: str, ids: np.ndarray | None = None) -> None:
+    """Warn, naming the first, when a region of a city of several has only its self-loop in ``adjacency``
+    (N, N): the GCN passes it nothing.  ``ids``: the regions' names (default 0..N-1)."""
+    alone = np.flatnonzero((np.asarray(adjacency) > 0).sum(1) <= 1)
+    if adjacency.shape[0] > 1 and alone.size:
+        name = int(alone[0] if ids is None else ids[alone[0]])
+        warnings.warn(f"{source}: region {name} (and {alone.size - 1} more) has no neighbour {where}", stacklevel=3)
+
+
 def select_regions(scenario: Scenario, regions: Sequence[int], source: str = "selection",
                    knn: int | None = None) -> Scenario:
     """The sub-city on ``regions`` (any subset, in the given order; e.g. the inner 4x4 of 8x8).
@@ -361,11 +370,9 @@ def select_regions(scenario: Scenario, regions: Sequence[int], source: str = "se
     f = _host_fields(scenario)
     sub = np.ix_(idx, idx)
     adjacency = f["adjacency"][sub] if knn is None else knn_adjacency(f["rebalancing_time"][sub], knn)
-    alone = np.flatnonzero((adjacency > 0).sum(1) <= 1)  # only its self-loop: the GCN passes it nothing
-    if knn is None and idx.size > 1 and alone.size:
-        warnings.warn(f"{source}: region {int(idx[alone[0]])} (and {alone.size - 1} more) has no neighbour in the "
-                      "induced graph of the selection; add ;knn=K to link each region to its K nearest",
-                      stacklevel=2)
+    if knn is None:
+        warn_isolated(adjacency, source, "in the induced graph of the selection; add ;knn=K to link each region to "
+                                         "its K nearest", idx)
     return make_scenario(
         demand_rate=f["demand_rate"][:, idx][:, :, idx], price=f["price"][:, idx][:, :, idx],
         trip_time=f["trip_time"][:, idx][:, :, idx], rebalancing_time=f["rebalancing_time"][sub],

@@ -87,6 +87,8 @@ def _broken(doc, mutate):
          "no totalAcc record for hour 19, the initial-fleet hour: json_hr 19 + round(json_tstep / 2 * T / 60) with "
          "json_tstep 3, T 20"),
         (lambda d: d.update(nlat=True), "nlat and nlon must be positive integers, got True"),  # not read as 1
+        (lambda d: d["rebTime"].append({**d["rebTime"][1], "reb_time": d["rebTime"][1]["reb_time"] + 60}),
+         "for hour 19, origin 0, destination 2, but rebTime[1] gives 6.4465"),  # a conflicting duplicate
         (lambda d: d.update(rebTime=[r for r in d["rebTime"] if not (r["origin"] == 0 and r["destination"] == 1)]),
          "no rebTime record for hour 19, origin 0, destination 1"),
         (lambda d: d.update(topology_graph=None), "'topology_graph' must be a list of"),
@@ -233,3 +235,10 @@ def test_prices_equal_in_float32_tie_so_padding_stacking_and_selecting_keep_the_
     for other in (pad(city_, 13), scenario_module.city(stack([city_, bigger]), 0),
                   select_regions(city_, range(city_.num_regions))):
         np.testing.assert_array_equal(real_order(other)[: len(real_order(city_))], real_order(city_))
+
+
+def test_a_topology_graph_that_leaves_a_region_alone_is_warned_about(brooklyn_json, tmp_path):
+    path = tmp_path / "alone.json"
+    path.write_text(json.dumps({**brooklyn_json, "topology_graph": []}))
+    with pytest.warns(UserWarning, match=r"region 0 \(and 13 more\) has no neighbour in 'topology_graph'"):
+        load_city(path, 9, 19, 3, 0.5, 20)
