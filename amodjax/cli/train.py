@@ -476,8 +476,11 @@ def resume(run: Run) -> Run:
         keep = {k: meta.get(k) for k in (*run.base_meta, "seed")}
         diff = differences(keep, {**run.base_meta, "seed": s})
         if diff:
+            longer = all(k.split(":")[0] in ("a2c.episodes", "a2c.updates") for k in diff)
             raise ValueError(f"--resume with a different configuration than {d / checkpoint.LAST} "
-                             f"(checkpoint vs now): {'; '.join(diff)}")
+                             f"(checkpoint vs now): {'; '.join(diff)}"
+                             + (f" (to train it longer, start a new run from it: --init "
+                                f"{d.parent if len(run.dirs) > 1 else d})" if longer else ""))
     try:
         states = [checkpoint.load(d / checkpoint.LAST, _seed_slice(run.state, i))[0] for i, d in enumerate(run.dirs)]
         best_actor = [_host(checkpoint.load_params(d / checkpoint.BEST, _seed_slice(run.state, i).params)["actor"])
@@ -522,8 +525,15 @@ def train(args: argparse.Namespace, run: Run) -> int:
             f.unlink()
         for d in dirs:
             d.mkdir(parents=True, exist_ok=True)
+    finished = int(run.state.update[0]) == config.updates
+    if args.resume and finished and all((d / "summary.json").exists() for d in dirs):
+        if writer:
+            print(f"{args.out}: the run is finished (update {config.updates} of {config.updates}) and evaluated; "
+                  f"nothing to do (to train on, start a new run from it with --init {args.out})")
+        return 0
     if args.resume and writer:
-        print(f"resuming from update {int(run.state.update[0])} of {config.updates}")
+        print(f"training finished at update {config.updates}; running the final evaluation" if finished else
+              f"resuming from update {int(run.state.update[0])} of {config.updates}")
     agent, _, train_chunk = make_train(config, env, run.sharding)
     chunk_seeds = jax.jit(jax.vmap(train_chunk, in_axes=(0, None, None)), static_argnums=2)
     policies, ed = make_rollouts(agent, env)

@@ -531,3 +531,25 @@ def test_resuming_other_seeds_than_the_run_holds_says_which_to_give(tmp_path, ca
     assert train.main(["--scenario", "grid2x2", "--steps", "4", "--seeds", "2", "--no-progress",
                        "--out", str(tmp_path / "one"), "--resume"]) == 2
     assert "holds the run of one seed" in capsys.readouterr().err
+
+
+def test_resuming_a_finished_run_does_nothing_and_a_longer_one_is_pointed_to_init(tmp_path, capsys):
+    run = _train(tmp_path, "run")
+    summary = (run / "summary.json").read_text()
+    capsys.readouterr()
+    assert train.main(["--scenario", "grid2x2", "--steps", "4", "--episodes", "8", "--batch", "2",
+                       "--updates-per-call", "2", "--seed", "5", "--eval-episodes", "2", "--val-episodes", "2",
+                       "--no-progress", "--out", str(run), "--resume"]) == 0
+    assert "the run is finished (update 4 of 4) and evaluated; nothing to do" in capsys.readouterr().out
+    assert (run / "summary.json").read_text() == summary  # not re-evaluated, its timings kept
+    assert train.main(["--scenario", "grid2x2", "--steps", "4", "--episodes", "16", "--batch", "2",
+                       "--updates-per-call", "2", "--seed", "5", "--eval-episodes", "2", "--val-episodes", "2",
+                       "--no-progress", "--out", str(run), "--resume"]) == 2
+    assert f"a2c.episodes: 8 vs 16 (to train it longer, start a new run from it: --init {run})" \
+        in capsys.readouterr().err
+    (run / "summary.json").unlink()  # as a Ctrl-C in the final evaluation leaves it: --resume runs that alone
+    assert train.main(["--scenario", "grid2x2", "--steps", "4", "--episodes", "8", "--batch", "2",
+                       "--updates-per-call", "2", "--seed", "5", "--eval-episodes", "2", "--val-episodes", "2",
+                       "--no-progress", "--out", str(run), "--resume"]) == 0
+    assert "training finished at update 4; running the final evaluation" in capsys.readouterr().out
+    assert json.loads((run / "summary.json").read_text())["final_eval"] == json.loads(summary)["final_eval"]
