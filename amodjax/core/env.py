@@ -279,12 +279,16 @@ class AMoDEnv:
 
         ``key`` only breaks ties inside the rebalancing solver; demand comes from the state.
         ``info`` holds the KPIs of step t (served demand, revenue, costs, reward, requests).
+        ``action``: any array-like of N shares (a list too, also under ``jit``).  The episode ends with
+        ``done`` at t = T; a step after it is not part of the episode (it runs on the look-ahead demand past T)
+        and the rollouts never take one.
         """
         obs, state, reward, done, info, _ = self.step_with_flow(key, state, action, scenario)
         return obs, state, reward, done, info
 
     def step_with_flow(self, key: jax.Array, state: EnvState, action: jax.Array, scenario: Scenario):
         """:meth:`step` that also returns the rebalancing flow (N, N) it applied."""
+        action = jnp.asarray(action)  # a list of traced shares under jit, too
         if jnp.shape(action) != (scenario.num_regions,):  # at trace time: never broadcast a wrong shape
             raise ValueError(f"action must have shape ({scenario.num_regions},), one share per region; "
                              f"got shape {jnp.shape(action)}")

@@ -290,6 +290,16 @@ def test_an_action_of_the_wrong_shape_is_rejected_not_broadcast(shape):
         E.AMoDEnv().step(jax.random.key(1), state, jnp.ones(shape) / 4, scenario)
 
 
+def test_an_action_given_as_a_list_steps_as_its_array_also_under_jit():
+    scenario = grid_city(2, 2, steps=3)
+    env = E.AMoDEnv()
+    _, state = env.reset(jax.random.key(0), scenario)
+    shares = [0.1, 0.2, 0.3, 0.4]
+    as_list = jax.jit(env.step)(jax.random.key(1), state, shares, scenario)
+    as_array = jax.jit(env.step)(jax.random.key(1), state, jnp.asarray(shares), scenario)
+    chex.assert_trees_all_equal(as_list, as_array)
+
+
 def test_stepping_to_counts_equals_stepping_to_the_action_that_gives_them():
     """step_to_counts(floor(a * idle)) is step_with_flow(a): the same state, KPIs and flow."""
     scenario = grid_city(3, 3, steps=4)
