@@ -32,8 +32,8 @@ class CityPreset:
             if (data_dir / name).is_file():
                 return load_city(data_dir / name, self.demand_ratio, self.json_hr,
                                  self.json_tstep, self.beta, self.steps)
-        raise ScenarioError(f"none of {list(self.files)} found in data directory {data_dir} (point --data-dir or "
-                            "$AMODJAX_DATA_DIR at the folder holding the city files)")
+        raise ScenarioError(f"none of {list(self.files)} found in data directory {data_dir} (point --data-dir, "
+                            "data_dir= in Python, or $AMODJAX_DATA_DIR at the folder holding the city files)")
 
 
 def _city(name: str, demand_ratio: float, json_hr: int, beta: float) -> CityPreset:
