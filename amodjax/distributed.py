@@ -12,13 +12,17 @@ that fall on its own devices.  Process 0 alone writes files and prints results.
 from __future__ import annotations
 
 import argparse
+import hashlib
 import os
+import sys
 
 import jax
 import numpy as np
 from jax.experimental import multihost_utils
 
 ENV_VARS = ("JAX_COORDINATOR_ADDRESS", "JAX_NUM_PROCESSES", "JAX_PROCESS_ID")
+JOIN_TIMEOUT_VAR = "AMODJAX_JOIN_TIMEOUT_S"  # how long a process waits for the others to start (default: JAX's 300)
+PER_PROCESS = ("coordinator", "num_processes", "process_id")  # the options that may differ between processes
 
 
 def add_args(parser: argparse.ArgumentParser) -> None:
@@ -59,8 +63,36 @@ def initialize(args: argparse.Namespace) -> int:
         raise ValueError(f"--process-id must be in [0, --num-processes); got {given['process_id']} of "
                          f"{given['num_processes']}")
     if given["num_processes"] > 1:
-        jax.distributed.initialize(given["coordinator"], given["num_processes"], given["process_id"])
+        timeout = os.environ.get(JOIN_TIMEOUT_VAR, "300")
+        if not timeout.isdigit() or int(timeout) < 1:
+            raise ValueError(f"${JOIN_TIMEOUT_VAR} must be a whole number of seconds >= 1, got {timeout!r}")
+        timeout = int(timeout)
+        # JAX aborts the process when the others do not come in time (no exception to catch): say so first
+        print(f"process {given['process_id']} of {given['num_processes']}: joining the run at {given['coordinator']} "
+              f"(waiting up to {timeout} s for the others to start; ${JOIN_TIMEOUT_VAR} sets it)", file=sys.stderr,
+              flush=True)
+        jax.distributed.initialize(given["coordinator"], given["num_processes"], given["process_id"],
+                                   initialization_timeout=timeout)
     return given["num_processes"]
+
+
+def differing_options(args: argparse.Namespace, unread: tuple[str, ...] = ()) -> list[str]:
+    """The options whose values are not the same on every process (empty on one process).
+
+    Every process must build the same run: another city, seed or episode count on one of them would mix
+    their episodes into one result or stop a collective with a runtime error.  One all-gather of a
+    4-byte digest per option (argparse's names) tells which differ, on every process alike.  ``unread``: options
+    only process 0 uses (files it alone writes), which may differ.
+    """
+    if jax.process_count() == 1:
+        return []
+    names = sorted(k for k in vars(args) if k not in PER_PROCESS + unread)
+    digests = np.array([np.frombuffer(hashlib.sha256(repr(getattr(args, k)).encode()).digest()[:4], "<i4")[0]
+                        for k in names], np.int32)
+    if len(set(stack_processes(np.int32(len(names))).tolist())) > 1:
+        return ["(the processes run different commands)"]
+    gathered = stack_processes(digests)  # (processes, options)
+    return [f"--{k.replace('_', '-')}" for k, column in zip(names, gathered.T, strict=True) if len(set(column)) > 1]
 
 
 def is_main() -> bool:
@@ -108,3 +140,12 @@ def all_agree(ok: bool) -> bool:
     if jax.process_count() == 1:
         return ok
     return bool(np.all(multihost_utils.process_allgather(np.asarray(ok, np.int32))))
+
+
+def check_same_options(args: argparse.Namespace, unread: tuple[str, ...] = ()) -> None:
+    """``ValueError`` on every process, naming them, when the processes were given different options
+    (but ``unread``, :func:`differing_options`)."""
+    differ = differing_options(args, unread)
+    if differ:
+        raise ValueError(f"the processes of the run were started with different {', '.join(differ)}: "
+                         "every process needs the same command, but for --process-id")

@@ -159,10 +159,20 @@ def test_a_single_process_needs_no_runtime(monkeypatch):
     assert distributed.all_agree(True) and not distributed.all_agree(False)
 
 
-def test_an_error_on_one_process_stops_every_process(tmp_path):
-    """Process 1 is given an invalid scenario: both exit with an error instead of process 0 waiting forever."""
-    procs = _two_processes("train.py", [*TRAIN, "--out", str(tmp_path / "r")], [], ["--steps", "0"])
+def test_processes_started_with_different_options_all_refuse_the_run_naming_them(tmp_path):
+    """Process 1 is given another episode length and seed: both exit with an error naming the two options,
+    instead of mixing their episodes into one result (or failing inside a collective)."""
+    procs = _two_processes("train.py", [*TRAIN, "--out", str(tmp_path / "r")], [], ["--steps", "0", "--seed", "6"])
     results = [p.communicate(timeout=600) for p in procs]
     assert [p.returncode for p in procs] == [2, 2]
-    assert "another process of the run refused it" in results[0][1]
-    assert "steps must be >= 1" in results[1][1]
+    assert all("started with different --seed, --steps" in err for _, err in results), results
+    assert not (tmp_path / "r").exists()
+
+
+def test_a_process_whose_others_never_start_gives_up_saying_so(tmp_path):
+    address = f"127.0.0.1:{_free_port()}"
+    p = _start("evaluate.py", ["--scenario", "grid2x2", "--policy", "ed", "--coordinator", address,
+                               "--num-processes", "2", "--process-id", "0"], env={distributed.JOIN_TIMEOUT_VAR: "3"})
+    _, err = p.communicate(timeout=120)  # JAX aborts it (a fatal error, not an exception) after 3 s
+    assert p.returncode != 0
+    assert f"process 0 of 2: joining the run at {address} (waiting up to 3 s for the others to start" in err

@@ -105,6 +105,7 @@ def main(argv=None) -> int:
     args = parse_args(argv)
     try:  # the environment, every scenario and output path are checked before the first episode
         distributed.initialize(args)
+        distributed.check_same_options(args, unread=("out", "table", "csv"))  # process 0 alone writes
         episode_sharding(args.devices)  # a count of devices JAX does not see is refused before any work
         env = AMoDEnv(sweep_env_config(args))
         scenarios = {name: scenario_from_args(args, name) for name in args.scenario}

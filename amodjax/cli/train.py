@@ -505,6 +505,7 @@ def main(argv=None) -> int:
     args = parse_args(argv)
     try:
         distributed.initialize(args)
+        distributed.check_same_options(args)
         run, error = prepare(args), None
     except (ScenarioError, ValueError) as e:
         run, error = None, e
