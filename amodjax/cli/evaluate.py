@@ -24,6 +24,7 @@ from amodjax.cli.options import (
     add_scenario_args,
     env_config_from_args,
     explicit_env_options,
+    positive_int,
     scenario_from_args,
     seed_arg,
 )
@@ -34,15 +35,8 @@ from amodjax.core.scenario import ScenarioError
 from amodjax.eval.evaluation import episode_sharding, summarize
 from amodjax.eval.tables import csv_text, format_run, format_table
 from amodjax.io import atomic_write_text, check_writable
-from amodjax.policies import registry
+from amodjax.policies import registry, trained
 from amodjax.policies.trained import trained_env_config
-
-
-def positive_int(text: str) -> int:
-    value = int(text)
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
-    return value
 
 
 def policy_name(text: str) -> str:
@@ -108,7 +102,14 @@ def main(argv=None) -> int:
         distributed.check_same_options(args, unread=("out", "table", "csv"))  # process 0 alone writes
         episode_sharding(args.devices)  # a count of devices JAX does not see is refused before any work
         env = AMoDEnv(sweep_env_config(args))
+        for what, names in (("--policy", args.policy), ("--scenario", args.scenario)):
+            twice = sorted({n for n in names if names.count(n) > 1})
+            if twice:
+                raise ValueError(f"{what} lists {', '.join(twice)} more than once")
         scenarios = {name: scenario_from_args(args, name) for name in args.scenario}
+        for scenario in scenarios.values():  # a checkpoint that fits the first city but not a later one
+            for policy in args.policy:
+                trained.check_fits(policy, env, scenario)
         for path, what in ((args.out, "--out"), (args.table, "--table"), (args.csv, "--csv")):
             if path is not None and distributed.is_main():
                 check_writable(path, what)

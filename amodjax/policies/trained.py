@@ -33,3 +33,17 @@ def trained_env_config(name: str) -> EnvConfig | None:
     if "env" not in meta:
         raise ValueError(f"{file} has no environment configuration (written by an older version): retrain it")
     return EnvConfig.from_dict(meta["env"])
+
+
+def check_fits(name: str, env, scenario) -> None:
+    """Raise ``ValueError`` / ``FileNotFoundError`` now, before any episode, if the policy ``name`` is a
+    checkpoint that cannot run in ``env`` on ``scenario`` (another environment; an MLP or CNN sized to another
+    city); nothing for other policies."""
+    base, arg = split_name(name)
+    if base != "checkpoint" or not arg:
+        return
+    from amodjax.agents import checkpoint
+    from amodjax.agents.a2c import check_compatible
+
+    file = checkpoint.resolve(arg)
+    check_compatible(checkpoint.load_meta(file), env, scenario, str(file))

@@ -553,3 +553,16 @@ def test_resuming_a_finished_run_does_nothing_and_a_longer_one_is_pointed_to_ini
                        "--no-progress", "--out", str(run), "--resume"]) == 0
     assert "training finished at update 4; running the final evaluation" in capsys.readouterr().out
     assert json.loads((run / "summary.json").read_text())["final_eval"] == json.loads(summary)["final_eval"]
+
+
+def test_a_sweep_refuses_a_checkpoint_that_does_not_fit_a_later_city_before_any_episode(tmp_path, capsys):
+    config = dataclasses.replace(TINY, network="mlp")
+    _, init, _ = make_train(config, AMoDEnv())
+    file = tmp_path / "mlp.msgpack"  # an untrained MLP for the 2x2 city (the check reads its metadata alone)
+    checkpoint.save(file, init(jax.random.key(0), CITY),
+                    {"a2c": config.to_dict(), "env": AMoDEnv().config.to_dict(), "num_regions": 4})
+    assert evaluate.main(["--scenario", "grid2x2", "grid2x3", "--steps", "4", "--policy", "ed", f"checkpoint:{file}",
+                          "--episodes", "2", "--batch", "2", "--out", str(tmp_path / "sweep.json")]) == 2
+    out, err = capsys.readouterr()
+    assert "is an MLP for 4 regions; this city has 6" in err
+    assert "grid2x2" not in out and not (tmp_path / "sweep.json").exists()  # nothing evaluated, nothing lost

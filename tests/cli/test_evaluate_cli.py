@@ -56,7 +56,7 @@ def test_json_scenario_with_reference_knobs(tmp_path, data_dir):
     (["--scenario", "grid0x3"], "'grid0x3': nlat must be >= 1, got 0"),  # a synthetic city's check, named
     (["--features", "scale free"], "invalid choice: 'scale free' (choose from 'paper', 'scale-free')"),
     (["--scenario", "nyc_brooklyn", "--data-dir", "/nonexistent"], "none of ['scenario_nyc_brooklyn.json'] found"),
-    (["--scenario", "grid2x2", "--episodes", "0"], "must be >= 1"),
+    (["--scenario", "grid2x2", "--episodes", "0"], "--episodes: must be an integer >= 1, got 0"),
     (["--policy", "ed:xyz"], "policy 'ed' takes no argument, got 'ed:xyz'"),
     (["--policy", "mpc:abc"], "mpc:H needs a positive integer H, got 'abc'"),
     (["--policy", "checkpoint"], "policy 'checkpoint' needs a path: checkpoint:PATH"),
@@ -64,6 +64,8 @@ def test_json_scenario_with_reference_knobs(tmp_path, data_dir):
     (["--seed", str(2**64)], "a seed must be in [0, 2**63)"),
     (["--city-seed", "-1"], "a seed must be in [0, 2**63)"),
     (["--out", "/"], "--out / is a directory, not a file"),
+    (["--policy", "ed", "none", "ed"], "--policy lists ed more than once"),  # the same row twice
+    (["--scenario", "grid2x2", "grid2x2"], "--scenario lists grid2x2 more than once"),
 ])
 def test_bad_options_give_clear_errors(args, message):
     proc = subprocess.run([sys.executable, str(ROOT / "evaluate.py"), *args], capture_output=True, text=True,
