@@ -498,7 +498,8 @@ def check_compatible(meta: dict, env: AMoDEnv, scenario: Scenario, what: str = "
     if "env" not in meta:
         raise ValueError(f"{what} has no environment configuration (written by an older version): retrain it")
     trained = EnvConfig.from_dict(meta["env"])
-    diff = trained.differences(env.config)
+    # the networks do not depend on the rebalancing solver that reaches their desired counts: any may run them
+    diff = [d for d in trained.differences(env.config) if not d.startswith("solver.")]
     if diff:
         raise ValueError(f"{what} was trained with another environment (trained vs requested): " + "; ".join(diff))
     if config.network == "mlp" and meta.get("num_regions") not in (None, scenario.num_regions):

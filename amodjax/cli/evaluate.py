@@ -76,23 +76,27 @@ def sweep_env_config(args: argparse.Namespace) -> EnvConfig:
 
     With checkpoints in the sweep it is theirs (they must agree): a policy is evaluated in the
     environment it was trained in, and an option given on the command line that contradicts
-    it is an error naming the field.  Without, it is the defaults plus the options given.
+    it is an error naming the field.  ``--solver`` is the exception: the policy's networks do not
+    depend on how its desired counts are reached, so any backend may evaluate it (the exact ones
+    reach the same costs; ties between equally cheap flows may differ).  Without checkpoints, it
+    is the defaults plus the options given.
     """
     trained = {p: c for p in args.policy if (c := trained_env_config(p)) is not None}
     if not trained:
         return env_config_from_args(args)
     (first, base), *others = trained.items()
     for name, config in others:
-        if diff := base.differences(config):
+        diff = [d for d in base.differences(config) if args.solver is None or not d.startswith("solver.")]
+        if diff:
             raise ValueError(f"{first} and {name} were trained in different environments ({'; '.join(diff)}): "
-                             "evaluate them in separate runs")
-    explicit = explicit_env_options(args)
-    asked = env_config_from_args(args, base).to_dict()
-    conflicts = differences({k: base.to_dict()[k] for k in explicit}, {k: asked[k] for k in explicit})
+                             "evaluate them in separate runs" + ("" if args.solver else " (or name a --solver)"))
+    explicit = [k for k in explicit_env_options(args) if k != "solver"]
+    asked = env_config_from_args(args, base)
+    conflicts = differences({k: base.to_dict()[k] for k in explicit}, {k: asked.to_dict()[k] for k in explicit})
     if conflicts:
         raise ValueError(f"{first} was trained in another environment than the options ask for (trained vs asked): "
                          f"{'; '.join(conflicts)}; leave the option out to evaluate in the checkpoint's environment")
-    return base
+    return asked  # the checkpoints' environment, with the --solver asked for
 
 
 def main(argv=None) -> int:

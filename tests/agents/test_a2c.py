@@ -24,6 +24,7 @@ from amodjax.cities import load_scenario
 from amodjax.cities.synthetic import grid_city
 from amodjax.cli import evaluate, train
 from amodjax.core.env import AMoDEnv
+from amodjax.solvers import RebalancingSolver
 
 CITY = grid_city(2, 2, steps=4, vehicles_per_region=5, seed=0)
 TINY = A2CConfig(episodes=8, batch=2, updates_per_call=2)
@@ -233,12 +234,21 @@ def test_a_checkpoint_runs_in_its_own_environment_and_refuses_another_naming_the
     assert "clip_matching_reward: False vs True" in err and "leave the option out" in err
     assert evaluate.main([*common, "--features", "paper"]) == 2
     assert "features: 'scale_free' vs 'paper'" in capsys.readouterr().err
+    # The solver is not learned: any backend evaluates the checkpoint (HiGHS, to check a result), in its environment
+    assert evaluate.main([*common, "--solver", "highs", "--out", str(out)]) == 0
+    assert {(r["solver"], r["env"]["features"]) for r in json.loads(out.read_text())["results"]} == {
+        ("highs", "scale_free")}
     # Two checkpoints of different environments in one sweep: refused (their rows would not pair).
     envs = {"checkpoint:a": EnvConfig(), "checkpoint:b": EnvConfig(lookahead=5), "ed": None}
     monkeypatch.setattr(evaluate, "trained_env_config", envs.get)
     with pytest.raises(ValueError, match="checkpoint:a and checkpoint:b were trained in different environments "
                                          r"\(lookahead: 10 vs 5\)"):
         evaluate.sweep_env_config(evaluate.parse_args(["--policy", "checkpoint:a", "ed", "checkpoint:b"]))
+    envs["checkpoint:b"] = EnvConfig(solver=RebalancingSolver(backend="pd"))  # trained with other solvers:
+    with pytest.raises(ValueError, match=r"solver.backend: 'auto' vs 'pd'\): evaluate them .* \(or name a --solver\)"):
+        evaluate.sweep_env_config(evaluate.parse_args(["--policy", "checkpoint:a", "checkpoint:b"]))
+    assert evaluate.sweep_env_config(evaluate.parse_args(["--policy", "checkpoint:a", "checkpoint:b", "--solver",
+                                                          "ssp"])).solver.backend == "ssp"  # unless one is named
 
 
 def test_a_cnn_checkpoint_refuses_another_grid_with_the_same_size(tmp_path):
