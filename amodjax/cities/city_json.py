@@ -118,9 +118,11 @@ def city_arrays(
         price_sum[step, o, d] += p * v * demand_ratio
         time_sum[step, o, d] += tt * v * demand_ratio / json_tstep
     if rate[:steps].sum() <= 0:
+        times = [rec["time_stamp"] for rec in data["demand"] if rec["demand"] > 0]
+        span = f"the file's requests span minutes {min(times):g}-{max(times):g}" if times else "the file has none"
         raise ScenarioError(
             f"{source}: no demand between minute {start} and {start + steps * json_tstep} "
-            f"(json_hr {json_hr}, json_tstep {json_tstep}, T {steps})"
+            f"(json_hr {json_hr}, json_tstep {json_tstep}, T {steps}, demand_ratio {demand_ratio:g}); {span}"
         )
     last = int(np.nonzero(rate[:steps].sum((1, 2)))[0][-1])
     if last < steps - 1:  # as the reference: past the data, no requests; a longer T only pads the episode

@@ -127,7 +127,8 @@ def test_a_fleet_whose_counts_are_not_exact_in_float32_is_refused():
 
 
 def test_empty_demand_window_is_an_error(data_dir):
-    with pytest.raises(ScenarioError, match="no demand between minute 0"):
+    with pytest.raises(ScenarioError, match=r"no demand between minute 0 and 60 \(json_hr 0, json_tstep 3, T 20, "
+                                            r"demand_ratio 9\); the file's requests span minutes 1140-1319"):
         load_city(data_dir / "scenario_nyc_brooklyn.json", 9, 0, 3, 0.5, 20)
 
 
