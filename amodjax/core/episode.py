@@ -21,7 +21,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from amodjax.core.env import AMoDEnv, EnvState
-from amodjax.core.scenario import Scenario, is_stacked
+from amodjax.core.scenario import Scenario, check_one_city, is_stacked
 from amodjax.core.sums import ordered_sum
 
 Policy = Callable[[jax.Array, jax.Array, EnvState, Scenario], jax.Array]
@@ -89,6 +89,7 @@ def rollout(env: AMoDEnv, policy: Policy, key: jax.Array, scenario: Scenario,
     The default records the per-step KPIs (``info`` plus ``fleet``); :func:`record_trace` adds
     the idle vehicles, the action and the flow at each decision point.
     """
+    check_one_city(scenario, "rollout")
     reset_key, step_keys = split_episode_key(key, scenario.steps)
     obs, state = env.reset(reset_key, scenario)
 

@@ -434,6 +434,13 @@ def is_stacked(scenario: Scenario) -> bool:
     return scenario.initial_idle.ndim == 2
 
 
+def check_one_city(scenario: Scenario, what: str) -> None:
+    """``ValueError`` naming ``what`` (a function that takes one city) when ``scenario`` is stacked."""
+    if is_stacked(scenario):
+        raise ValueError(f"{what} takes one city; this scenario stacks {scenario.initial_idle.shape[0]}: pick one "
+                         "with amodjax.core.scenario.city(scenario, i) (batch_rollout takes them all)")
+
+
 def city(scenario: Scenario, index) -> Scenario:
     """City ``index`` (an int or a traced int, or an array of them) of a stacked scenario."""
     return jax.tree.map(lambda x: x[index], scenario)

@@ -23,7 +23,7 @@ from matplotlib.patches import FancyArrowPatch
 
 from amodjax.core.env import AMoDEnv
 from amodjax.core.episode import Policy, record_trace, rollout
-from amodjax.core.scenario import Scenario
+from amodjax.core.scenario import Scenario, check_one_city
 
 # ---------------------------------------------------------------------------- city map
 
@@ -69,6 +69,7 @@ def city_map(
     with the number of vehicles (annotated on the arrow).  Curved arrows keep ``i -> j`` and
     ``j -> i`` apart.
     """
+    check_one_city(scenario, "city_map")
     ax = ax or _new_ax()
     mask = np.asarray(scenario.node_mask, bool)
     xy = region_xy(np.asarray(scenario.coords))
@@ -144,8 +145,11 @@ def kpi_panel(infos: Mapping[str, np.ndarray], ax: Axes | None = None, *, title:
     ``infos`` is a ``rollout`` info dict or an :func:`episode_trace`; with ``idle`` ((T,) or
     (T, N)) and ``in_transit`` (T,) the fleet state is drawn dashed on a right-hand axis.
     """
-    ax = ax or _new_ax((7.0, 3.5))
     served = np.asarray(infos["served_demand"])
+    if served.ndim != 1:
+        raise ValueError(f"kpi_panel draws one episode, whose KPIs are (T,); got {served.shape}: pick one "
+                         "(infos[k][i]) or average them first")
+    ax = ax or _new_ax((7.0, 3.5))
     steps = np.arange(len(served))
     ax.plot(steps, served, "o-", label="served", color="tab:green")
     ax.plot(steps, np.asarray(infos["requests"]) - served, "s-", label="unserved", color="tab:red")

@@ -16,7 +16,7 @@ from matplotlib.patches import FancyArrowPatch  # noqa: E402
 
 from amodjax.cities.synthetic import grid_city  # noqa: E402
 from amodjax.core.env import AMoDEnv  # noqa: E402
-from amodjax.core.scenario import pad  # noqa: E402
+from amodjax.core.scenario import pad, stack  # noqa: E402
 from amodjax.policies import equal_distribution  # noqa: E402
 from amodjax.viz import plot  # noqa: E402
 
@@ -99,6 +99,18 @@ def test_kpi_panel_one_point_per_step(city, trace, tmp_path):
     np.testing.assert_array_equal(unserved, trace["requests"] - trace["served_demand"])
     plain = plot.kpi_panel({k: trace[k] for k in ("served_demand", "requests", "rebalancing_vehicles")})
     assert len(plain.figure.axes) == 1
+
+
+def test_plots_of_one_city_or_episode_refuse_a_stack_or_batch_naming_what_to_pick(city, trace):
+    stacked = stack([city, pad(grid_city(2, 2, steps=6), 9)])
+    for draw, what in ((lambda: plot.city_map(stacked), "city_map"),
+                       (lambda: plot.episode_trace(AMoDEnv(), equal_distribution, jax.random.key(0), stacked),
+                        "rollout")):
+        with pytest.raises(ValueError, match=f"{what} takes one city; this scenario stacks 2: pick one with "):
+            draw()
+    batch = {k: np.stack([trace[k]] * 4) for k in ("served_demand", "requests", "rebalancing_vehicles")}
+    with pytest.raises(ValueError, match=r"kpi_panel draws one episode, whose KPIs are \(T,\); got \(4, 6\)"):
+        plot.kpi_panel(batch)
 
 
 def write_log(path, rows):
