@@ -38,7 +38,8 @@ ORIGINAL_S_PER_EPISODE = 0.205  # the original gnn-rl-for-amod ED episode of thi
 
 
 def main() -> None:
-    p = argparse.ArgumentParser()
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0] + " Needs the NYC 4x4 file: $AMODJAX_DATA_DIR "
+                                "(default ../shared/data beside the repository).")
     p.add_argument("--quick", action="store_true", help="fewer episodes")
     p.add_argument("--solver", default=RebalancingSolver().backend)
     args = p.parse_args()

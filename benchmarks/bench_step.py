@@ -84,7 +84,7 @@ def main() -> None:
         row, parts = measure(city, batch)
         rows.append(row)
         print(row, flush=True)
-    print()
+    print("\nmicroseconds per instance (vmapped batch, compile excluded, median of 3)")
     print(markdown_table(["city", "N", "batch", *parts], rows))
 
 
