@@ -33,15 +33,46 @@ def add_args(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--process-id", type=int, help="this process's id in [0, num-processes) (default $JAX_PROCESS_ID)")
 
 
+class RefusedElsewhere(Exception):
+    """Another process of the run could not parse its options: every process stops, with no further collective."""
+
+
+def parse_args_together(parse, argv=None) -> argparse.Namespace:
+    """``parse(argv)``; when it fails (argparse exits) in a multi-process run, this process still joins the run to
+    say so, so that the others stop at once (:func:`initialize` raises :class:`RefusedElsewhere` there) instead of
+    waiting for it until the join timeout."""
+    try:
+        return parse(argv)
+    except SystemExit as e:
+        if e.code not in (0, None):  # not --help
+            p = argparse.ArgumentParser(add_help=False, exit_on_error=False)  # parse() said what is wrong
+            add_args(p)
+            try:
+                initialize(p.parse_known_args(argv)[0], parsed=False)
+            except (argparse.ArgumentError, SystemExit, ValueError, RefusedElsewhere):
+                pass  # a single process, an unusable setup, or told already: nothing more to say
+        raise
+
+
 def _under_srun() -> bool:
     return int(os.environ.get("SLURM_NTASKS", "1")) > 1 and "SLURM_STEP_NODELIST" in os.environ
 
 
-def initialize(args: argparse.Namespace) -> int:
+def initialize(args: argparse.Namespace, parsed: bool = True) -> int:
     """Join the multi-process run the flags or the environment describe (if any); the number of processes.
 
-    Raises ``ValueError`` naming what is missing or out of range (before contacting anyone).
+    Raises ``ValueError`` naming what is missing or out of range (before contacting anyone), and
+    :class:`RefusedElsewhere` when a process of the run joined only to say that its options did not parse
+    (``parsed=False``, :func:`parse_args_together`).
     """
+    processes = _join(args)
+    if processes > 1 and not all_agree(parsed):  # the first collective of every run
+        raise RefusedElsewhere("another process of the run could not parse its options (see its output)")
+    return processes
+
+
+def _join(args: argparse.Namespace) -> int:
+    """:func:`initialize` up to joining: the number of processes."""
     given = {"coordinator": args.coordinator or os.environ.get(ENV_VARS[0]),
              "num_processes": args.num_processes, "process_id": args.process_id}
     for name, var in (("num_processes", ENV_VARS[1]), ("process_id", ENV_VARS[2])):

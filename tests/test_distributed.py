@@ -169,6 +169,17 @@ def test_processes_started_with_different_options_all_refuse_the_run_naming_them
     assert not (tmp_path / "r").exists()
 
 
+def test_a_process_whose_options_do_not_parse_still_stops_the_others_at_once():
+    """argparse refuses process 1's policy name: it joins the run only to say so, and process 0 stops at once
+    instead of waiting for it until the join timeout."""
+    procs = _two_processes("evaluate.py", ["--scenario", "grid2x2", "--steps", "4", "--episodes", "2"],
+                           ["--policy", "ed"], ["--policy", "edd"])
+    results = [p.communicate(timeout=120) for p in procs]
+    assert [p.returncode for p in procs] == [2, 2]
+    assert "another process of the run could not parse its options" in results[0][1]
+    assert "unknown policy 'edd'" in results[1][1]
+
+
 def test_a_process_whose_others_never_start_gives_up_saying_so(tmp_path):
     address = f"127.0.0.1:{_free_port()}"
     p = _start("evaluate.py", ["--scenario", "grid2x2", "--policy", "ed", "--coordinator", address,

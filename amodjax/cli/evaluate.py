@@ -100,7 +100,7 @@ def sweep_env_config(args: argparse.Namespace) -> EnvConfig:
 
 
 def main(argv=None) -> int:
-    args = parse_args(argv)
+    args = distributed.parse_args_together(parse_args, argv)
     try:  # the environment, every scenario and output path are checked before the first episode
         distributed.initialize(args)
         distributed.check_same_options(args, unread=("out", "table", "csv"))  # process 0 alone writes
@@ -118,6 +118,9 @@ def main(argv=None) -> int:
             if path is not None and distributed.is_main():
                 check_writable(path, what)
         error = None
+    except distributed.RefusedElsewhere as e:  # nothing more to agree on
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     except (ScenarioError, ValueError, FileNotFoundError) as e:
         error = e
     if not distributed.all_agree(error is None):  # in a multi-process run, all processes start or none

@@ -502,11 +502,14 @@ def _host(tree):
 
 
 def main(argv=None) -> int:
-    args = parse_args(argv)
+    args = distributed.parse_args_together(parse_args, argv)
     try:
         distributed.initialize(args)
         distributed.check_same_options(args)
         run, error = prepare(args), None
+    except distributed.RefusedElsewhere as e:  # nothing more to agree on
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     except (ScenarioError, ValueError) as e:
         run, error = None, e
     if not distributed.all_agree(error is None):  # in a multi-process run, every process starts or none
