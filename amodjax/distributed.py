@@ -22,7 +22,9 @@ from jax.experimental import multihost_utils
 
 ENV_VARS = ("JAX_COORDINATOR_ADDRESS", "JAX_NUM_PROCESSES", "JAX_PROCESS_ID")
 JOIN_TIMEOUT_VAR = "AMODJAX_JOIN_TIMEOUT_S"  # how long a process waits for the others to start (default: JAX's 300)
-PER_PROCESS = ("coordinator", "num_processes", "process_id")  # the options that may differ between processes
+# Options that may differ between processes: where each joins, where each host keeps the city files, and
+# whether a progress bar is drawn (process 0 alone draws it)
+PER_PROCESS = ("coordinator", "num_processes", "process_id", "data_dir", "progress")
 
 
 def add_args(parser: argparse.ArgumentParser) -> None:
@@ -179,4 +181,4 @@ def check_same_options(args: argparse.Namespace, unread: tuple[str, ...] = ()) -
     differ = differing_options(args, unread)
     if differ:
         raise ValueError(f"the processes of the run were started with different {', '.join(differ)}: "
-                         "every process needs the same command, but for --process-id")
+                         "every process needs the same command, but for --process-id, --data-dir and --no-progress")
