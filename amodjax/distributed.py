@@ -6,7 +6,9 @@ variables ``JAX_COORDINATOR_ADDRESS``, ``JAX_NUM_PROCESSES`` and ``JAX_PROCESS_I
 SLURM's variables under ``srun`` (JAX's own cluster detection).  After :func:`initialize`,
 ``jax.devices()`` lists every process's devices, so the meshes built by
 :func:`amodjax.eval.evaluation.episode_sharding` span all hosts; each process runs the episodes
-that fall on its own devices.  Process 0 alone writes files and prints results.
+that fall on its own devices.  Process 0 alone writes files and prints results.  Every run starts with
+the same checks on all processes: that each parsed its options (:func:`parse_args_together`), then that
+they are the same options (:func:`check_same_options`).
 """
 
 from __future__ import annotations
