@@ -62,5 +62,7 @@ def check_creatable(directory: Path, what: str, path: Path) -> None:
         directory = directory.parent
     if not directory.is_dir():
         raise ValueError(f"{what} {path}: {directory} is a file, not a directory")
-    if not os.access(directory, os.W_OK | os.X_OK):
-        raise ValueError(f"{what} {path}: {directory} is not writable")
+    try:  # a real (deleted) temporary file: os.access says yes to root on /proc or a read-only mount
+        tempfile.TemporaryFile(dir=directory).close()
+    except OSError as e:
+        raise ValueError(f"{what} {path}: {directory} is not writable ({e.strerror})") from None

@@ -28,3 +28,13 @@ def test_a_failed_write_leaves_the_old_file_and_no_temporary_file(tmp_path, monk
         io.atomic_write_bytes(path, b"new")
     assert path.read_bytes() == b"old"
     assert [p.name for p in tmp_path.iterdir()] == [path.name]
+
+
+def test_a_path_is_checked_writable_by_writing_there_not_by_permission_bits(tmp_path):
+    # root passes os.access on /proc, where no file can be created: the check now tries one (and removes it)
+    io.check_writable(tmp_path / "new" / "out.json", "--out")
+    io.check_directory_writable(tmp_path / "run", "--out")
+    assert list(tmp_path.iterdir()) == []
+    if os.path.isdir("/proc"):
+        with pytest.raises(ValueError, match="--out /proc/x.json: /proc is not writable"):
+            io.check_writable("/proc/x.json", "--out")
