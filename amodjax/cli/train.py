@@ -434,6 +434,8 @@ def prepare(args: argparse.Namespace) -> Run:
     existing += [f for d in dirs for f in sorted((d / VALIDATED).glob("checkpoint_*.msgpack"))]
     if args.resume and args.overwrite:
         raise ValueError("--resume and --overwrite exclude each other")
+    if args.resume:
+        check_resumed_seeds(out, seeds)
     if existing and not args.resume and not args.overwrite:
         raise ValueError(f"{out} already holds a run ({existing[0].name}, ...): --resume to continue it, "
                          "--overwrite to start afresh, or another --out")
@@ -447,8 +449,6 @@ def prepare(args: argparse.Namespace) -> Run:
               [] if args.resume else existing, state, [[] for _ in seeds], [[] for _ in seeds],
               [{"reward": -np.inf, "gain_vs_ed_pct": -np.inf, "update": 0} for _ in seeds], [None for _ in seeds],
               0.0, held_out)
-    if args.resume:
-        check_resumed_seeds(out, seeds)
     return resume(run) if args.resume else run
 
 
