@@ -104,7 +104,8 @@ def _join(args: argparse.Namespace) -> int:
         timeout = int(timeout)
         # JAX aborts the process when the others do not come in time (no exception to catch): say so first
         print(f"process {given['process_id']} of {given['num_processes']}: joining the run at {given['coordinator']} "
-              f"(waiting up to {timeout} s for the others to start; ${JOIN_TIMEOUT_VAR} sets it)", file=sys.stderr,
+              f"(waiting {timeout} s, and JAX's few more, for the others to start; ${JOIN_TIMEOUT_VAR} sets it)",
+              file=sys.stderr,
               flush=True)
         jax.distributed.initialize(given["coordinator"], given["num_processes"], given["process_id"],
                                    initialization_timeout=timeout)
@@ -182,5 +183,8 @@ def check_same_options(args: argparse.Namespace, unread: tuple[str, ...] = ()) -
     (but ``unread``, :func:`differing_options`)."""
     differ = differing_options(args, unread)
     if differ:
-        raise ValueError(f"the processes of the run were started with different {', '.join(differ)}: "
-                         "every process needs the same command, but for --process-id, --data-dir and --no-progress")
+        free = [f"--{k.replace('_', '-')}" for k in ("data_dir", "progress", *unread) if k in vars(args)]
+        free = [f if f != "--progress" else "--no-progress" for f in free]
+        raise ValueError(f"the processes of the run were started with different {', '.join(differ)} (as given, "
+                         f"defaults spelled out included): every process needs the same command, but for "
+                         f"--process-id{''.join(', ' + f for f in free)}")

@@ -165,7 +165,8 @@ def test_processes_started_with_different_options_all_refuse_the_run_naming_them
     procs = _two_processes("train.py", [*TRAIN, "--out", str(tmp_path / "r")], [], ["--steps", "0", "--seed", "6"])
     results = [p.communicate(timeout=600) for p in procs]
     assert [p.returncode for p in procs] == [2, 2]
-    assert all("started with different --seed, --steps" in err for _, err in results), results
+    assert all("started with different --seed, --steps (as given" in err for _, err in results), results
+    assert "but for --process-id, --data-dir, --no-progress" in results[0][1]
     assert not (tmp_path / "r").exists()
 
 
@@ -186,4 +187,4 @@ def test_a_process_whose_others_never_start_gives_up_saying_so(tmp_path):
                                "--num-processes", "2", "--process-id", "0"], env={distributed.JOIN_TIMEOUT_VAR: "3"})
     _, err = p.communicate(timeout=120)  # JAX aborts it (a fatal error, not an exception) after 3 s
     assert p.returncode != 0
-    assert f"process 0 of 2: joining the run at {address} (waiting up to 3 s for the others to start" in err
+    assert f"process 0 of 2: joining the run at {address} (waiting 3 s, and JAX's few more, for the others" in err

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -105,11 +106,12 @@ def main(argv=None) -> int:
         distributed.initialize(args)
         distributed.check_same_options(args, unread=("out", "table", "csv"))  # process 0 alone writes
         episode_sharding(args.devices)  # a count of devices JAX does not see is refused before any work
-        env = AMoDEnv(sweep_env_config(args))
         for what, names in (("--policy", args.policy), ("--scenario", args.scenario)):
+            names = [os.path.normpath(n) for n in names]  # checkpoint:RUN and checkpoint:RUN/ are one policy
             twice = sorted({n for n in names if names.count(n) > 1})
             if twice:
                 raise ValueError(f"{what} lists {', '.join(twice)} more than once")
+        env = AMoDEnv(sweep_env_config(args))
         scenarios = {name: scenario_from_args(args, name) for name in args.scenario}
         for scenario in scenarios.values():  # a checkpoint that fits the first city but not a later one
             for policy in args.policy:

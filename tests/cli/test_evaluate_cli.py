@@ -65,6 +65,7 @@ def test_json_scenario_with_reference_knobs(tmp_path, data_dir):
     (["--city-seed", "-1"], "a seed must be in [0, 2**63)"),
     (["--out", "/"], "--out / is a directory, not a file"),
     (["--policy", "ed", "none", "ed"], "--policy lists ed more than once"),  # the same row twice
+    (["--policy", "checkpoint:runs/x", "checkpoint:runs/x/"], "--policy lists checkpoint:runs/x more than once"),
     (["--scenario", "grid2x2", "grid2x2"], "--scenario lists grid2x2 more than once"),
 ])
 def test_bad_options_give_clear_errors(args, message):
