@@ -19,12 +19,11 @@ from __future__ import annotations
 
 import dataclasses
 import inspect
-import numbers
 
 from amodjax import policies, solvers
 from amodjax.cities import available_scenarios, load_scenario
 from amodjax.core.env import AMoDEnv, EnvConfig
-from amodjax.core.episode import ACTION_MODES, batch_rollout, episode_keys, episode_totals, rollout
+from amodjax.core.episode import batch_rollout, episode_keys, episode_totals, rollout
 from amodjax.core.scenario import Scenario, ScenarioError
 from amodjax.eval.evaluation import summarize
 from amodjax.solvers import RebalancingSolver
@@ -68,14 +67,6 @@ def evaluate(policy: str, env: AMoDEnv, scenario: Scenario, episodes: int = 100,
     seed are compared on the same requests.  Returns ``{"summary": {kpi: {"mean", "std"}},
     "per_episode": {kpi: (episodes,)}, "episodes_per_s", "compile_s", "wall_s"}``.
     """
-    if not isinstance(policy, str):
-        raise TypeError(f"policy must be a registered name (see available_policies()), got {policy!r}: "
-                        "rollout() and batch_rollout() take a policy function, and "
-                        "@amodjax.policies.registry.policy(NAME) registers one by name")
-    if action not in ACTION_MODES:
-        raise ValueError(f"action must be one of {list(ACTION_MODES)}, got {action!r}")
-    if isinstance(seed, bool) or not isinstance(seed, numbers.Integral) or not 0 <= seed < 2**63:
-        raise ValueError(f"seed must be an integer in [0, 2**63), got {seed!r}")
     run = policies.evaluate(policy, policies.PolicyContext(env, scenario, action), episodes, batch, seed)
     return {"summary": summarize(run["per_episode"]), **run}
 

@@ -183,8 +183,8 @@ def check_same_options(args: argparse.Namespace, unread: tuple[str, ...] = ()) -
     (but ``unread``, :func:`differing_options`)."""
     differ = differing_options(args, unread)
     if differ:
-        free = [f"--{k.replace('_', '-')}" for k in ("data_dir", "progress", *unread) if k in vars(args)]
-        free = [f if f != "--progress" else "--no-progress" for f in free]
+        flags = {"data_dir": "--data-dir", "progress": "--no-progress"} | {k: f"--{k}" for k in unread}
+        free = [flag for k, flag in flags.items() if k in vars(args)]
         raise ValueError(f"the processes of the run were started with different {', '.join(differ)} (as given, "
                          f"defaults spelled out included): every process needs the same command, but for "
                          f"--process-id{''.join(', ' + f for f in free)}")

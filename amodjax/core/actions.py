@@ -47,8 +47,8 @@ def desired_counts(action: jax.Array, idle: jax.Array, mask: jax.Array) -> jax.A
     # can sit (16,000,003 vehicles over 4 regions desired 3,999,997-4,000,002, not 4,000,000).  There a share
     # is taken as whole only within 0.5/N of it: ED's floors then stay within one vehicle of float64's up to
     # 2**24.  Below, the four ulps as before, bit for bit.
-    fraction = share - jnp.floor(share)
-    near_whole = jnp.floor(share) + (1 - fraction <= tolerance)
+    whole = jnp.floor(share)
+    near_whole = whole + (1 - (share - whole) <= tolerance)
     desired = jnp.where(bump * share <= tolerance, jnp.floor(share * (1 + bump)), near_whole).astype(jnp.int32)
     # float rounding can push the sum one over: take the excess from the largest entries
     excess = jnp.maximum(desired.sum() - total, 0)

@@ -14,6 +14,7 @@ Each policy module registers itself; :mod:`amodjax.policies` imports the built-i
 
 from __future__ import annotations
 
+import numbers
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -22,7 +23,7 @@ import jax
 import numpy as np
 
 from amodjax.core.env import AMoDEnv
-from amodjax.core.episode import ActionMode, Policy, episode_keys
+from amodjax.core.episode import ACTION_MODES, ActionMode, Policy, episode_keys
 from amodjax.core.scenario import Scenario
 from amodjax.distributed import stack_processes
 from amodjax.eval.evaluation import KPIS, evaluate_policy
@@ -77,7 +78,12 @@ def known(name: str) -> bool:
 
 
 def check_name(name: str) -> str:
-    """``name`` if it is a registered policy with a valid argument, else ``ValueError`` saying what is wrong."""
+    """``name`` if it is a registered policy with a valid argument, else ``ValueError`` saying what is wrong
+    (``TypeError`` for something that is not a name, such as a policy function)."""
+    if not isinstance(name, str):
+        raise TypeError(f"policy must be a registered name (see available_policies()), got {name!r}: "
+                        "rollout() and batch_rollout() take a policy function, and "
+                        "@amodjax.policies.registry.policy(NAME) registers one by name")
     base, arg = split_name(name)
     if not known(base):
         raise ValueError(f"unknown policy {base!r} (known: {', '.join(names())})")
@@ -104,6 +110,10 @@ def evaluate(name: str, context: PolicyContext, episodes: int, batch: int, seed:
              devices: int | None = 1) -> dict:
     """Per-episode totals and timing of policy ``name`` on ``episodes`` episodes (paired keys)."""
     base, arg = split_name(check_name(name))
+    if context.action not in ACTION_MODES:
+        raise ValueError(f"action must be one of {list(ACTION_MODES)}, got {context.action!r}")
+    if isinstance(seed, bool) or not isinstance(seed, numbers.Integral) or not 0 <= seed < 2**63:
+        raise ValueError(f"seed must be an integer in [0, 2**63), got {seed!r}")
     if base in POLICIES:
         fn = POLICIES[base](context, arg)
         return evaluate_policy(context.env, fn, context.scenario, episodes, batch, seed, devices)
