@@ -67,6 +67,9 @@ def evaluate(policy: str, env: AMoDEnv, scenario: Scenario, episodes: int = 100,
     seed are compared on the same requests.  Returns ``{"summary": {kpi: {"mean", "std"}},
     "per_episode": {kpi: (episodes,)}, "episodes_per_s", "compile_s", "wall_s"}``.
     """
+    if action == "sample" and policies.registry.known(str(policy)) and not policies.registry.follows_action(policy):
+        raise ValueError(f"action={action!r} changes only checkpoint policies (their Dirichlet draws), "
+                         f"not {policy!r}")
     run = policies.evaluate(policy, policies.PolicyContext(env, scenario, action), episodes, batch, seed)
     return {"summary": summarize(run["per_episode"]), **run}
 

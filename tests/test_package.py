@@ -89,6 +89,8 @@ def test_front_door_errors_name_the_problem():
     env, scenario = amodjax.make("grid2x2", steps=3)
     with pytest.raises(ValueError, match=r"action must be one of \['mean', 'sample'\], got 'bogus'"):
         amodjax.evaluate("ed", env, scenario, episodes=2, batch=2, action="bogus")
+    with pytest.raises(ValueError, match=r"action='sample' changes only checkpoint policies .*, not 'ed'"):
+        amodjax.evaluate("ed", env, scenario, episodes=2, batch=2, action="sample")
     with pytest.raises(ValueError, match=r"seed must be an integer in \[0, 2\*\*63\), got -1"):
         amodjax.evaluate("ed", env, scenario, episodes=2, batch=2, seed=-1)
     with pytest.raises(TypeError, match=r"policy must be a registered name .* rollout\(\) and batch_rollout"):

@@ -111,6 +111,9 @@ def main(argv=None) -> int:
             twice = sorted({n for n in names if names.count(n) > 1})
             if twice:
                 raise ValueError(f"{what} lists {', '.join(twice)} more than once")
+        if args.action == "sample" and not any(registry.follows_action(p) for p in args.policy):
+            raise ValueError(f"--action {args.action} changes only checkpoint policies (their Dirichlet draws); "
+                             f"none of --policy {' '.join(args.policy)} is one")
         env = AMoDEnv(sweep_env_config(args))
         scenarios = {name: scenario_from_args(args, name) for name in args.scenario}
         for scenario in scenarios.values():  # a checkpoint that fits the first city but not a later one
@@ -149,7 +152,7 @@ def main(argv=None) -> int:
             result = {
                 "scenario": name, "policy": policy, "episodes": args.episodes, "seed": args.seed,
                 "batch": run["batch"], "solver": env.config.solver.backend, "steps": scenario.steps,
-                "action": args.action, "env": env.config.to_dict(),
+                "action": args.action if registry.follows_action(policy) else None, "env": env.config.to_dict(),
                 **summarize(run["per_episode"]),
                 "wall_s": run["wall_s"], "compile_s": run["compile_s"], "episodes_per_s": run["episodes_per_s"],
                 "per_episode": {k: v.tolist() for k, v in run["per_episode"].items()},

@@ -608,6 +608,7 @@ def train(args: argparse.Namespace, run: Run) -> int:
                             checkpoint.save(d / VALIDATED / f"checkpoint_{done}.msgpack", _seed_slice(host, i),
                                             {**run.base_meta, "seed": seeds[i], "wall_s": wall, "best": best[i]})
                 # the log first, then the checkpoint: a resumed run truncates the log to its checkpoint
+                wall = prior_wall + time.perf_counter() - t_start  # with the validation, as a finished run counts
                 for i, d in enumerate(dirs if writer else []):
                     _write_csv(d / "log.csv", log_fields, logs[i])
                     _write_csv(d / "validation.csv", val_fields, vals[i])
@@ -702,7 +703,8 @@ def report(args, run: Run, rollouts, last_actor, best_actor, train_wall: float, 
         summaries.append(summary)
     name = "A2C-" + config.network.upper()
     print(f"trained {len(seeds)} seed(s) x {config.episodes} episodes in {train_wall:.1f} s "
-          f"({summaries[0]['episodes_per_s']:.1f} episodes/s)")
+          f"({summaries[0]['episodes_per_s']:.1f} episodes/s)"
+          + (", as its checkpoints record (this run only evaluated)" if first_call_s is None else ""))
     for city_name in run.names:
         s_ed = by_city[city_name][0]["ed"]
         where = f" on {city_name}" if len(run.names) > 1 else ""

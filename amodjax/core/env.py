@@ -292,6 +292,8 @@ class AMoDEnv:
         if jnp.shape(action) != (scenario.num_regions,):  # at trace time: never broadcast a wrong shape
             raise ValueError(f"action must have shape ({scenario.num_regions},), one share per region; "
                              f"got shape {jnp.shape(action)}")
+        if jnp.iscomplexobj(action):  # casting to float would silently drop the imaginary parts
+            raise ValueError(f"action must be real shares, got dtype {action.dtype}")
         desired = desired_counts(action, state.idle, scenario.node_mask)
         obs, state, reward, done, info, flow = self.step_to_counts(key, state, desired, scenario)
         info["action_sanitised"] = ~is_valid_action(action, scenario.node_mask)

@@ -43,15 +43,19 @@ HostRunner = Callable[[PolicyContext, str | None, jax.Array], dict[str, np.ndarr
 POLICIES: dict[str, PolicyFactory] = {}
 HOST_RUNNERS: dict[str, HostRunner] = {}
 ARGUMENTS: dict[str, str | None] = {}  # name -> what its ":ARG" is ("PATH", "H", ...), None = takes none
+SAMPLING: set[str] = set()  # names whose actions follow PolicyContext.action (the others ignore it)
 INTEGER_ARGUMENTS = ("H",)  # argument names that must be positive integers
 SEEDED_ARGUMENTS = ("EPISODES[:SEED]",)  # a positive integer, optionally ":" and a training seed >= 0
 
 
-def policy(name: str, argument: str | None = None):
-    """Register a factory as policy ``name``; ``argument`` names what ``name:ARG`` takes (None: nothing)."""
+def policy(name: str, argument: str | None = None, samples: bool = False):
+    """Register a factory as policy ``name``; ``argument`` names what ``name:ARG`` takes (None: nothing);
+    ``samples``: its actions follow the context's action mode (mean or sampled)."""
 
     def register(factory: PolicyFactory) -> PolicyFactory:
         POLICIES[name], ARGUMENTS[name] = factory, argument
+        if samples:
+            SAMPLING.add(name)
         return factory
 
     return register
@@ -100,6 +104,11 @@ def check_name(name: str) -> str:
             raise ValueError(f"{base}:{expected} needs a positive integer, optionally followed by ':' and a "
                              f"training seed >= 0 (e.g. {base}:3000:1), got {arg!r}")
     return name
+
+
+def follows_action(name: str) -> bool:
+    """Whether policy ``name``'s actions depend on the action mode (a checkpoint's Dirichlet mean or draws)."""
+    return split_name(name)[0] in SAMPLING
 
 
 def names() -> list[str]:

@@ -7,7 +7,7 @@ from amodjax.core.episode import Policy
 from amodjax.policies.registry import PolicyContext, policy, split_name
 
 
-@policy("checkpoint", argument="PATH")
+@policy("checkpoint", argument="PATH", samples=True)
 def _checkpoint(context: PolicyContext, arg: str | None) -> Policy:
     """A policy trained by train.py: ``checkpoint:RUN_DIR`` or ``checkpoint:FILE``."""
     from amodjax.agents.a2c import policy_from_checkpoint  # the agents need flax: import on use

@@ -201,6 +201,10 @@ def test_evaluate_loads_the_trained_checkpoint(tmp_path):
     summary = json.loads((run / "summary.json").read_text())
     result = json.loads(out.read_text())
     assert result["reward"]["mean"] == pytest.approx(summary["final_eval"]["policy"]["reward"]["mean"], rel=1e-6)
+    # --action applies to the checkpoint alone; ED's row does not claim sampled actions
+    assert evaluate.main(["--scenario", "grid2x2", "--steps", "4", "--policy", f"checkpoint:{run}", "ed",
+                          "--action", "sample", "--episodes", "2", "--batch", "2", "--out", str(out)]) == 0
+    assert [r["action"] for r in json.loads(out.read_text())["results"]] == ["sample", None]
 
 
 @pytest.mark.slow
@@ -561,8 +565,15 @@ def test_resuming_a_finished_run_does_nothing_and_a_longer_one_is_pointed_to_ini
     assert train.main(["--scenario", "grid2x2", "--steps", "4", "--episodes", "8", "--batch", "2",
                        "--updates-per-call", "2", "--seed", "5", "--eval-episodes", "2", "--val-episodes", "2",
                        "--no-progress", "--out", str(run), "--resume"]) == 0
-    assert "training finished at update 4; running the final evaluation" in capsys.readouterr().out
-    assert json.loads((run / "summary.json").read_text())["final_eval"] == json.loads(summary)["final_eval"]
+    out = capsys.readouterr().out
+    assert "training finished at update 4; running the final evaluation" in out
+    assert "as its checkpoints record (this run only evaluated)" in out  # the time is not this run's
+    resumed = json.loads((run / "summary.json").read_text())
+    assert resumed["final_eval"] == json.loads(summary)["final_eval"]
+    # the recorded time is the training's, its last validation included
+    recorded = checkpoint.load_meta(run / checkpoint.LAST)["wall_s"]
+    assert resumed["wall_s"] == pytest.approx(recorded, abs=0.01)  # (plus the moment before the loop)
+    assert recorded <= json.loads(summary)["wall_s"] < recorded + 0.5
 
 
 def test_a_sweep_refuses_a_checkpoint_that_does_not_fit_a_later_city_before_any_episode(tmp_path, capsys):

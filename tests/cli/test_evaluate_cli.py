@@ -67,6 +67,8 @@ def test_json_scenario_with_reference_knobs(tmp_path, data_dir):
     (["--policy", "ed", "none", "ed"], "--policy lists ed more than once"),  # the same row twice
     (["--policy", "checkpoint:runs/x", "checkpoint:runs/x/"], "--policy lists checkpoint:runs/x more than once"),
     (["--scenario", "grid2x2", "grid2x2"], "--scenario lists grid2x2 more than once"),
+    (["--policy", "ed", "random", "--action", "sample"],
+     "--action sample changes only checkpoint policies (their Dirichlet draws); none of --policy ed random is one"),
 ])
 def test_bad_options_give_clear_errors(args, message):
     proc = subprocess.run([sys.executable, str(ROOT / "evaluate.py"), *args], capture_output=True, text=True,

@@ -290,6 +290,13 @@ def test_an_action_of_the_wrong_shape_is_rejected_not_broadcast(shape):
         E.AMoDEnv().step(jax.random.key(1), state, jnp.ones(shape) / 4, scenario)
 
 
+def test_a_complex_action_is_rejected_not_cast_to_its_real_part():
+    scenario = grid_city(2, 2, steps=3)
+    obs, state = E.AMoDEnv().reset(jax.random.key(0), scenario)
+    with pytest.raises(ValueError, match="action must be real shares, got dtype complex64"):
+        E.AMoDEnv().step(jax.random.key(1), state, jnp.full(4, 0.25 + 1j, jnp.complex64), scenario)
+
+
 def test_an_action_given_as_a_list_steps_as_its_array_also_under_jit():
     scenario = grid_city(2, 2, steps=3)
     env = E.AMoDEnv()
