@@ -75,8 +75,10 @@ def main() -> None:
         results = sweep(CITY, ["ed", *(c for v in ckpts.values() for c in v)], args.runs / f"eval_{f}.json")
         if results["ed"] != baselines["ed"]:  # the same demand draws, the same dynamics: must be identical
             raise SystemExit(f"ED differs between the sweeps ({results['ed']} vs {baselines['ed']}): not paired")
+        where = pretrained.resolve()  # named from the checkout where it lies in it, else as given
+        where = where.relative_to(ROOT.resolve()) if where.is_relative_to(ROOT.resolve()) else pretrained
         labels = {"trained": f"A2C-GNN (trained here, {args.episodes} episodes, {args.seeds} seeds)",
-                  "pretrained": f"A2C-GNN pre-trained on the inner 4x4 (`{pretrained.relative_to(ROOT)}`), 0-shot"}
+                  "pretrained": f"A2C-GNN pre-trained on the inner 4x4 (`{where}`), 0-shot"}
         runs = {labels[k]: [results[c] for c in v] for k, v in ckpts.items()}
         text += rows_of(f, baselines, runs)
         if "pretrained" not in ckpts:

@@ -350,3 +350,23 @@ def test_report_only_without_the_runs_stops_before_any_evaluation(script, run, t
 ])
 def test_bad_counts_runs_and_cities_are_refused_before_any_measurement(script, args, message, monkeypatch, capsys):
     assert message in _refused(monkeypatch, capsys, script, *args)
+
+
+def test_irregular_names_a_pretrained_run_given_relative_or_outside_the_checkout(tmp_path, monkeypatch):
+    """Its label was the path relative to the checkout, which raised for any other path, after every sweep."""
+    irregular = _import_experiment(monkeypatch, "irregular")
+    for s in range(2):
+        seed = tmp_path / "elsewhere" / "paper" / "inner4x4" / f"seed_{s}"
+        seed.mkdir(parents=True)
+        (seed / "checkpoint_best.msgpack").write_bytes(b"")
+    kpis = {"reward": 1.0, "served_demand": 1.0, "rebalancing_cost": 1.0}
+    monkeypatch.setattr(irregular, "train_run", lambda city, run, *args: run)
+    monkeypatch.setattr(irregular, "sweep", lambda city, policies, out: {p: kpis for p in policies})
+    tables = []
+    monkeypatch.setattr(irregular, "write_results", lambda name, header, text, *args: tables.append("\n".join(text)))
+    monkeypatch.chdir(tmp_path)
+    for given in (tmp_path / "elsewhere", Path("elsewhere")):
+        monkeypatch.setattr(sys, "argv", ["irregular.py", "--seeds", "2", "--features", "paper",
+                                          "--runs", str(tmp_path / "runs"), "--pretrained", str(given)])
+        irregular.main()
+        assert f"A2C-GNN pre-trained on the inner 4x4 (`{given / 'paper' / 'inner4x4'}`), 0-shot" in tables[-1]

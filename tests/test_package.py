@@ -93,5 +93,11 @@ def test_front_door_errors_name_the_problem():
         amodjax.evaluate("ed", env, scenario, episodes=2, batch=2, action="sample")
     with pytest.raises(ValueError, match=r"seed must be an integer in \[0, 2\*\*63\), got -1"):
         amodjax.evaluate("ed", env, scenario, episodes=2, batch=2, seed=-1)
+    from amodjax.core.scenario import pad, stack
+    stacked = stack([pad(scenario, 9), amodjax.make("grid3x3", steps=3)[1]])  # would average two cities' episodes
+    with pytest.raises(ValueError, match="evaluate takes one city; this scenario stacks 2: pick one"):
+        amodjax.evaluate("ed", env, stacked, episodes=2, batch=2)
+    with pytest.raises(ValueError, match="reset takes one city; this scenario stacks 2"):
+        env.reset(amodjax.episode_keys(0, 1)[0], stacked)
     with pytest.raises(TypeError, match=r"policy must be a registered name .* rollout\(\) and batch_rollout"):
         amodjax.evaluate(amodjax.policies.equal_distribution, env, scenario)

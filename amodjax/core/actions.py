@@ -12,6 +12,8 @@ def sanitize_action(action: jax.Array, mask: jax.Array) -> jax.Array:
     The one documented rule for invalid actions: non-finite entries (NaN, +-inf) and negative
     entries count as 0, padded regions get 0, and the rest is renormalised to sum to 1; an
     action with no positive mass left becomes the uniform distribution over real regions.
+    Entries are taken as float32: past 3.4e38 they are infinite (so 0), and below ~1.2e-38 (subnormal)
+    they may count as 0 where the CPU flushes subnormals.
 
     Args:
       action: (N,) any float array.
@@ -21,6 +23,10 @@ def sanitize_action(action: jax.Array, mask: jax.Array) -> jax.Array:
     """
     a = jnp.asarray(action, jnp.float32)
     a = jnp.where(jnp.isfinite(a) & (a > 0) & mask, a, 0.0)
+    # XLA divides by the sum as a product with its reciprocal, which is subnormal (flushed to 0) past ~1e38, or
+    # the sum overflows: so huge shares are scaled down first, exactly (a power of two), and only they, so that
+    # every other action is renormalised bit for bit as before
+    a = jnp.where(a.sum() > 2.0**64, a * 2.0**-64, a)
     total = a.sum()
     uniform = mask / jnp.maximum(mask.sum(), 1)
     return jnp.where(total > 0, a / jnp.where(total > 0, total, 1.0), uniform)

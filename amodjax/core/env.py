@@ -39,7 +39,7 @@ from amodjax.configs import differences
 from amodjax.core.actions import desired_counts, is_valid_action
 from amodjax.core.demand import requests_at
 from amodjax.core.matching import match
-from amodjax.core.scenario import Scenario
+from amodjax.core.scenario import Scenario, check_one_city
 from amodjax.core.sums import ordered_sum
 from amodjax.solvers import RebalancingSolver, rebalance
 
@@ -269,6 +269,7 @@ class AMoDEnv:
 
     def reset(self, key: jax.Array, scenario: Scenario) -> tuple[jax.Array, EnvState]:
         """Start an episode whose demand is drawn from ``key``; returns (obs (N, F), state)."""
+        check_one_city(scenario, "reset")  # (inside vmap over cities, each is one)
         state = initial_state(key, scenario)
         requests = requests_at(key, scenario.demand_rate, state.t, scenario.poisson)
         state = matching_step(state, requests, scenario, self.config)
@@ -288,6 +289,7 @@ class AMoDEnv:
 
     def step_with_flow(self, key: jax.Array, state: EnvState, action: jax.Array, scenario: Scenario):
         """:meth:`step` that also returns the rebalancing flow (N, N) it applied."""
+        check_one_city(scenario, "step")
         action = jnp.asarray(action)  # a list of traced shares under jit, too
         if jnp.shape(action) != (scenario.num_regions,):  # at trace time: never broadcast a wrong shape
             raise ValueError(f"action must have shape ({scenario.num_regions},), one share per region; "

@@ -24,7 +24,7 @@ import numpy as np
 
 from amodjax.core.env import AMoDEnv
 from amodjax.core.episode import ACTION_MODES, ActionMode, Policy, episode_keys
-from amodjax.core.scenario import Scenario
+from amodjax.core.scenario import Scenario, check_one_city
 from amodjax.distributed import stack_processes
 from amodjax.eval.evaluation import KPIS, evaluate_policy
 
@@ -123,6 +123,7 @@ def evaluate(name: str, context: PolicyContext, episodes: int, batch: int, seed:
         raise ValueError(f"action must be one of {list(ACTION_MODES)}, got {context.action!r}")
     if isinstance(seed, bool) or not isinstance(seed, numbers.Integral) or not 0 <= seed < 2**63:
         raise ValueError(f"seed must be an integer in [0, 2**63), got {seed!r}")
+    check_one_city(context.scenario, "evaluate")  # a stacked one would average its cities' episodes
     if base in POLICIES:
         fn = POLICIES[base](context, arg)
         return evaluate_policy(context.env, fn, context.scenario, episodes, batch, seed, devices)

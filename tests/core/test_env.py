@@ -11,7 +11,7 @@ import pytest
 from amodjax.cities.city_json import load_city
 from amodjax.cities.synthetic import grid_city
 from amodjax.core import env as E
-from amodjax.core.actions import desired_counts
+from amodjax.core.actions import desired_counts, sanitize_action
 from amodjax.core.demand import episode_requests
 from amodjax.core.episode import batch_rollout, rollout
 from amodjax.core.scenario import to_numpy
@@ -95,6 +95,17 @@ def test_vehicles_are_conserved_under_any_action(kind):
         assert np.asarray(sanitised).all()
     if kind == "dirichlet":
         assert not np.asarray(sanitised).any()
+
+
+@pytest.mark.parametrize("action, expected", [
+    ([1e38, 1e38, 0, 0], [0.5, 0.5, 0, 0]),  # the sum overflows float32: scaled first, not all zero
+    ([3e38, 1, 0, 0], [1, 0, 0, 0]),
+    ([3e38, 3e38, 3e38, 3e38], [0.25] * 4),
+])
+def test_shares_whose_sum_overflows_are_still_renormalised(action, expected):
+    mask = jnp.ones(4, bool)
+    a = jax.jit(sanitize_action)(jnp.asarray(action, jnp.float32), mask)
+    np.testing.assert_allclose(a, expected, atol=1e-7)
 
 
 def test_same_key_same_trajectory_and_different_key_differs():
