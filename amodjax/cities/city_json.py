@@ -133,9 +133,9 @@ def city_arrays(
     has = rate > 0
     price = np.where(has, price_sum / np.where(has, rate, 1.0), 0.0)
     mean_time = np.where(has, time_sum / np.where(has, rate, 1.0), 0.0)
-    trip_time = np.where(has, np.maximum(np.round(mean_time), 1), 0).astype(np.int32)
+    trip_time = np.where(has, np.maximum(np.round(mean_time), 1), 0)  # (float: make_scenario bounds it, then casts)
 
-    reb = np.full((n, n), -1, np.int64)
+    reb = np.full((n, n), -1.0)  # (float: make_scenario bounds the times, then casts)
     if not isinstance(data["rebTime"], list):
         raise ScenarioError(f"{source}: 'rebTime' must be a list of records")
     first = {}  # (origin, destination) -> (index, reb_time) of its first record at json_hr
@@ -150,7 +150,7 @@ def city_arrays(
             if before != rt:  # which of the two is meant is a guess
                 raise ScenarioError(f"{where}: reb_time {rt} for hour {hr}, origin {o}, destination {d}, but "
                                     f"rebTime[{j}] gives {before}")
-            reb[o, d] = max(int(round(rt / json_tstep)), 1)
+            reb[o, d] = max(round(rt / json_tstep), 1)
     np.fill_diagonal(reb, 0)  # staying put is free (the reference graph has no self-loops)
     missing = np.argwhere(reb < 0)
     if missing.size:
@@ -196,7 +196,7 @@ def city_arrays(
         "poisson_rate": rate,
         "price": price,
         "demand_time_steps": trip_time,
-        "reb_time_steps": reb.astype(np.int32),
+        "reb_time_steps": reb,
         "acc_init": np.full(n, per_region, np.int64),
         "beta_per_step": np.float64(beta * json_tstep),
         "tf": np.int64(steps),

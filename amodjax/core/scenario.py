@@ -29,6 +29,10 @@ class ScenarioError(ValueError):
 
 # Vehicle counts are exact integers in float32 (observations, relaxed solvers) up to 2**24.
 MAX_FLEET = 2**24
+# The longest trip or rebalancing time, in steps: every episode carries a queue of vehicles in transit this long
+# per region (and shifts it each step), so a time past it is a unit mistake rather than a city (2**14 steps: 11
+# days at one-minute steps).
+MAX_TIME_STEPS = 2**14
 # Host bytes per (t, i, j) cell while a scenario is built: the float64 inputs, the rankings
 # (int64 during the sort): 56 bytes at peak (tracemalloc, grid 12x12 and 20x20), plus 20
 # for the device copies (three float32/int32 arrays, four int16 rankings).
@@ -254,6 +258,13 @@ def make_scenario(
         raise ScenarioError(f"{source}: episode length T={steps} must be in [1, {h}] (demand steps)")
     if (price < 0).any():
         raise ScenarioError(f"{source}: negative price at (t, i, j) = {tuple(np.argwhere(price < 0)[0])}")
+    for name, arr in (("trip time", trip_time), ("rebalancing time", reb)):
+        if (arr > MAX_TIME_STEPS).any():
+            where = tuple(int(x) for x in np.argwhere(arr > MAX_TIME_STEPS)[0])
+            axes = "(t, i, j)" if arr.ndim == 3 else "(i, j)"
+            raise ScenarioError(f"{source}: {name} of {arr[where]:,.0f} steps at {axes} = {where} is longer than "
+                                f"{MAX_TIME_STEPS:,} steps, the most the vehicle queues "
+                                "hold (are the times in minutes, and the step as long as meant?)")
     short = (rate > 0) & (trip_time < 1)
     if short.any():
         raise ScenarioError(f"{source}: trip time < 1 step where demand > 0 at {tuple(np.argwhere(short)[0])}")

@@ -93,6 +93,13 @@ def _broken(doc, mutate):
          "no rebTime record for hour 19, origin 0, destination 1"),
         (lambda d: d.update(topology_graph=None), "'topology_graph' must be a list of"),
         (lambda d: [r.update(demand=1e300) for r in d["demand"]], "is above 1e+05 requests per step"),
+        # times in the wrong unit: vehicle queues of billions of steps (killed for memory), or past int32 (a false
+        # "shorter than one step")
+        (lambda d: [r.update(travel_time=3e5) for r in d["demand"]],
+         "trip time of 100,000 steps at (t, i, j) = (0, 1, 6) is longer than 16,384 steps, the most the vehicle"),
+        (lambda d: [r.update(travel_time=1e10) for r in d["demand"]], "trip time of 3,333,333,333 steps"),
+        (lambda d: [r.update(reb_time=1e12) for r in d["rebTime"]],
+         "rebalancing time of 333,333,333,333 steps at (i, j) = (0, 1) is longer than 16,384 steps"),
     ],
 )
 def test_malformed_file_names_file_record_and_problem(brooklyn_json, tmp_path, mutate, message):
