@@ -91,9 +91,11 @@ def train_on(cities: list[str], out: Path, args, left_out: bool) -> Path:
     train only if it was not."""
     episodes = args.episodes if left_out else args.target_episodes
     demand_spread = args.demand_spread if left_out else 0.0
+    same = {"seeds": args.seeds, "features": args.features, "cities": cities,  # all that the tables label
+            "batch": args.batch if left_out else None}
     if args.report_only:
-        return check_budget(out, episodes, args.returns, demand_spread)
-    if args.reuse and budget_difference(out, episodes, args.returns, demand_spread) is None:
+        return check_budget(out, episodes, args.returns, demand_spread, **same)
+    if args.reuse and budget_difference(out, episodes, args.returns, demand_spread, **same) is None:
         return out
     budget = ["--episodes", str(episodes)] + (["--batch", str(args.batch)] if left_out else [])
     rc = train.main(["--scenario", *cities, "--data-dir", str(args.data_dir), "--features", args.features,

@@ -69,19 +69,30 @@ WITHIN_PCT = 3.0  # issue 9: zero-shot within 3% of the policy trained on the ta
 
 
 def budget_difference(out: Path, episodes: int, returns: str = "episode", demand_spread: float = 0.0,
-                      val_spread: float = 0.0) -> str | None:
+                      val_spread: float = 0.0, *, seeds: int | None = None, features: str | None = None,
+                      cities: list[str] | None = None, batch: int | None = None) -> str | None:
     """What differs between the run in ``out`` and one of ``episodes`` per seed whose returns were standardised
     as ``returns`` says, whose demand was reweighted with ``demand_spread`` and whose validation also reweighted
     it with ``val_spread`` (``train.py --returns``, ``--demand-spread`` and ``--val-demand-spread``, in its seeds'
-    configuration; runs from before an option have its default); None if nothing does."""
+    configuration; runs from before an option have its default); and, where given, of ``seeds`` training seeds,
+    ``features``, trained on ``cities`` at ``batch`` episodes per update.  None if nothing differs."""
     if not (out / "summary.json").exists():
         return f"{out} holds no finished run"
-    trained = json.loads((out / "summary.json").read_text())["episodes"]
-    if trained != episodes:
-        return f"{out} was trained for {trained} episodes, not the {episodes} this report would say"
+    summary = json.loads((out / "summary.json").read_text())
+    if summary["episodes"] != episodes:
+        return f"{out} was trained for {summary['episodes']} episodes, not the {episodes} this report would say"
+    if seeds is not None and len(summary.get("seeds", [])) != seeds:
+        return f"{out} holds {len(summary.get('seeds', [])) or 'one'} training seed(s), not {seeds}"
     for seed in sorted(out.glob("seed_*/summary.json")):
-        config = json.loads(seed.read_text())["config"]
+        recorded = json.loads(seed.read_text())
+        config = recorded["config"]
         a2c = config["a2c"]
+        if features is not None and (used := config["env"]["features"]) != features.replace("-", "_"):
+            return f"{seed.parent} has {used!r} features, not {features!r}"
+        if cities is not None and "cities" in recorded and (used := recorded["cities"]) != list(cities):
+            return f"{seed.parent} was trained on {' '.join(used)}, not {' '.join(cities)}"
+        if batch is not None and (used := a2c["batch"]) != batch:
+            return f"{seed.parent} was trained at {used} episodes per update, not {batch}"
         if (used := a2c.get("returns", "episode")) != returns:
             return f"{seed.parent} standardised its returns by {used!r}, not {returns!r}"
         if (used := a2c.get("demand_spread", 0.0)) != demand_spread:
@@ -92,11 +103,11 @@ def budget_difference(out: Path, episodes: int, returns: str = "episode", demand
 
 
 def check_budget(out: Path, episodes: int, returns: str = "episode", demand_spread: float = 0.0,
-                 val_spread: float = 0.0) -> Path:
-    """``out`` if its run is of this budget and these options (:func:`budget_difference`); SystemExit naming the
-    difference if not, so that ``--report-only`` never reports runs of another budget or objective under this
-    one's."""
-    if difference := budget_difference(out, episodes, returns, demand_spread, val_spread):
+                 val_spread: float = 0.0, **options) -> Path:
+    """``out`` if its run is of this budget and these options (:func:`budget_difference`, ``options`` its
+    keywords); SystemExit naming the difference if not, so that ``--report-only`` never reports runs of another
+    budget or objective under this one's."""
+    if difference := budget_difference(out, episodes, returns, demand_spread, val_spread, **options):
         raise SystemExit(f"{difference}: re-train it (run without --report-only) or pass its options")
     return out
 
@@ -133,9 +144,10 @@ def train_city(city: str, features: str, args, runs: Path, demand_spread: float 
     ``runs``, that one."""
     tag = spread_tag(demand_spread, val_spread)
     out = runs / features / (f"{city}_{tag}" if tag else city)  # <city>__demand_spread_<s>[_val_spread_<v>]
+    same = {"seeds": args.seeds, "features": features, "cities": [city]}  # all that the tables label
     if args.report_only:
-        return check_budget(out, args.episodes, args.returns, demand_spread, val_spread)
-    if args.reuse and budget_difference(out, args.episodes, args.returns, demand_spread, val_spread) is None:
+        return check_budget(out, args.episodes, args.returns, demand_spread, val_spread, **same)
+    if args.reuse and budget_difference(out, args.episodes, args.returns, demand_spread, val_spread, **same) is None:
         return out
     rc = train.main(["--scenario", city, "--data-dir", str(args.data_dir), "--features", features,
                      "--returns", args.returns, "--demand-spread", str(demand_spread),

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import importlib
+import json
 import os
 import signal
 import sys
@@ -147,8 +148,10 @@ def test_leave_one_out_reuses_a_finished_run_of_the_same_budget_and_trains_anoth
     monkeypatch.setattr(leave_one_out.train, "main", lambda argv: trained.append(argv) or 0)
     run = tmp_path / "only_nyc_brooklyn"
     (run / "seed_0").mkdir(parents=True)
-    (run / "summary.json").write_text('{"episodes": 16000, "wall_s": 1.0}')
-    (run / "seed_0" / "summary.json").write_text('{"config": {"a2c": {"returns": "ed", "demand_spread": 0.0}}}')
+    seeds, features = leave_one_out.DEFAULTS["seeds"], leave_one_out.DEFAULTS["features"]
+    (run / "summary.json").write_text(json.dumps({"episodes": 16000, "wall_s": 1.0, "seeds": list(range(seeds))}))
+    (run / "seed_0" / "summary.json").write_text(json.dumps({"cities": ["nyc_brooklyn"], "config": {
+        "a2c": {"returns": "ed", "demand_spread": 0.0}, "env": {"features": features}}}))
     args = SimpleNamespace(**leave_one_out.DEFAULTS, report_only=False, reuse=True, data_dir=tmp_path)
     args.returns, args.demand_spread = "ed", 1.0
     assert leave_one_out.train_on(["nyc_brooklyn"], run, args, left_out=False) == run
@@ -158,6 +161,9 @@ def test_leave_one_out_reuses_a_finished_run_of_the_same_budget_and_trains_anoth
     args.returns = "batch"  # another objective: trained again
     leave_one_out.train_on(["nyc_brooklyn"], run, args, left_out=False)
     assert len(trained) == 2
+    args.returns, args.seeds = "ed", seeds + 1  # more seeds than the run holds: trained again
+    leave_one_out.train_on(["nyc_brooklyn"], run, args, left_out=False)
+    assert len(trained) == 3
 
 
 def test_leave_one_out_refuses_a_negative_demand_spread(monkeypatch, capsys):
@@ -220,6 +226,17 @@ def test_a_report_only_run_refuses_runs_of_another_budget_or_returns(monkeypatch
     assert zero_shot.check_budget(tmp_path, 100, "ed", 1.0, 1.0) == tmp_path
     assert "validated with a demand spread of 1, not 0" in zero_shot.budget_difference(tmp_path, 100, "ed", 1.0)
     assert "holds no finished run" in zero_shot.budget_difference(tmp_path / "absent", 100)
+    # --reuse and --report-only label the tables with the seeds, features, cities and batch asked for: the run's own
+    (tmp_path / "summary.json").write_text('{"episodes": 100, "seeds": [0, 1]}')
+    (tmp_path / "seed_0" / "summary.json").write_text(json.dumps({"cities": ["grid3x3", "grid2x3"], "config": {
+        "a2c": {"returns": "ed", "batch": 2}, "env": {"features": "scale_free"}}}))
+    same = {"seeds": 2, "features": "scale-free", "cities": ["grid3x3", "grid2x3"], "batch": 2}
+    assert zero_shot.budget_difference(tmp_path, 100, "ed", **same) is None
+    for other, message in [({"seeds": 3}, "holds 2 training seed(s), not 3"),
+                           ({"features": "paper"}, "has 'scale_free' features, not 'paper'"),
+                           ({"cities": ["grid3x3", "star3"]}, "was trained on grid3x3 grid2x3, not grid3x3 star3"),
+                           ({"batch": 4}, "was trained at 2 episodes per update, not 4")]:
+        assert message in zero_shot.budget_difference(tmp_path, 100, "ed", **{**same, **other})
 
 
 def test_zero_shot_refuses_an_unknown_city_before_training(monkeypatch, capsys):
