@@ -16,7 +16,8 @@ the paper's Chengdu, whose data is not public):
    CQL (``cql:EPISODES:SEED``, one table per training seed), the checkpoints, MPC-standard
    (the upper bound) and ``mpc3`` (MPC-tri-level lower bound), horizon 30 both.
 3. Writes ``experiments/results/paper_table_<city>.{json,md,csv}`` (one row per policy and seed,
-   from ``evaluate.py``) and ``experiments/results/paper_tables.{md,json}``: per method the mean
+   from ``evaluate.py``) and ``experiments/results/paper_tables.{md,json}`` (``paper_tables_<a>__<b>...`` for
+   other ``--cities``, so that a subset never replaces the combined table): per method the mean
    over training seeds with the standard deviation across them, against ED (the same
    episodes), against the MPC-tri-level lower bound and against MPC-standard.  CQL's learning
    curve and the share of its decisions that differ from ED's split: experiments/cql_study.py.
@@ -93,10 +94,18 @@ def spread(values) -> str:
     return f"{v.mean():+.2f}% ± {v.std(ddof=1):.2f}" if v.size > 1 else f"{v.mean():+.2f}%"
 
 
+def _sweep_key(policy: str) -> str:
+    """A policy as the sweeps' rows are matched: a checkpoint by its run and seed (``<city>_<kind>/seed_<s>``), so
+    that the committed sweeps, written with another checkout's absolute paths, are read in any checkout."""
+    if not policy.startswith("checkpoint:"):
+        return policy
+    return "checkpoint:" + "/".join(Path(policy.removeprefix("checkpoint:")).parts[-2:])
+
+
 def summarise(city: str, args) -> list[dict]:
     """One row per method: reward and gains (mean over its seeds, std across them)."""
     sweep = json.loads((RESULTS / f"paper_table_{city}.json").read_text())
-    by_name = {r["policy"]: r for r in sweep["results"]}
+    by_name = {_sweep_key(r["policy"]): r for r in sweep["results"]}
 
     def episodes(name):
         return np.asarray(by_name[name]["per_episode"]["reward"], float)
@@ -104,9 +113,13 @@ def summarise(city: str, args) -> list[dict]:
     ed, lower, upper = episodes("ed"), episodes("mpc3"), episodes("mpc")
     rows = []
     for method, names in policies(city, args).items():
-        per_seed = [episodes(n) for n in names if n in by_name]
-        if not per_seed:
-            continue
+        names = [_sweep_key(n) for n in names]
+        if missing := [n for n in names if n not in by_name]:
+            if method not in LEARNED and len(missing) == len(names):
+                continue  # a sweep from before this baseline
+            sys.exit(f"{RESULTS / f'paper_table_{city}.json'} has no row of {missing[0]} ({method}): its sweep "
+                     "evaluated other policies; run without --report-only to evaluate these")
+        per_seed = [episodes(n) for n in names]
         rewards = [r.mean() for r in per_seed]
         rows.append({
             "city": city, "method": method, "seeds": len(per_seed), "reward": float(np.mean(rewards)),
@@ -114,8 +127,8 @@ def summarise(city: str, args) -> list[dict]:
             "vs_ed_pct": [float(100 * (r.mean() / ed.mean() - 1)) for r in per_seed],
             "vs_mpc3_pct": [float(100 * (r.mean() / lower.mean() - 1)) for r in per_seed],
             "vs_mpc_pct": [float(100 * (r.mean() / upper.mean() - 1)) for r in per_seed],
-            "served": float(np.mean([by_name[n]["served_demand"]["mean"] for n in names if n in by_name])),
-            "rebalancing_cost": float(np.mean([by_name[n]["rebalancing_cost"]["mean"] for n in names if n in by_name])),
+            "served": float(np.mean([by_name[n]["served_demand"]["mean"] for n in names])),
+            "rebalancing_cost": float(np.mean([by_name[n]["rebalancing_cost"]["mean"] for n in names])),
         })
     return rows
 
@@ -166,9 +179,11 @@ def main() -> None:
                          "gap_pct": 100 * (reward["MPC-standard"] / reward["MPC-tri-level (lower bound)"] - 1)}
     text = markdown(rows, bracket)
     RESULTS.mkdir(parents=True, exist_ok=True)
-    (RESULTS / "paper_tables.md").write_text(text)
-    (RESULTS / "paper_tables.json").write_text(json.dumps({"rows": rows, "bracket": bracket,
-                                                           "wall_s": time.perf_counter() - t0}, indent=1))
+    # other cities than the paper's three never replace the combined table
+    name = "paper_tables" if args.cities == list(CITIES) else "paper_tables_" + "__".join(args.cities)
+    (RESULTS / f"{name}.md").write_text(text)
+    (RESULTS / f"{name}.json").write_text(json.dumps({"rows": rows, "bracket": bracket,
+                                                      "wall_s": time.perf_counter() - t0}, indent=1))
     print(text)
     print(f"({time.perf_counter() - t0:.0f} s)")
 

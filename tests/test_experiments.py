@@ -387,3 +387,28 @@ def test_irregular_names_a_pretrained_run_given_relative_or_outside_the_checkout
                                           "--runs", str(tmp_path / "runs"), "--pretrained", str(given)])
         irregular.main()
         assert f"A2C-GNN pre-trained on the inner 4x4 (`{given / 'paper' / 'inner4x4'}`), 0-shot" in tables[-1]
+
+
+def test_paper_tables_report_only_reads_the_committed_sweeps_in_any_checkout(tmp_path, monkeypatch, capsys):
+    """The committed sweeps name checkpoints by another checkout's absolute paths; their learned rows were dropped
+    without a word, and a subset of cities replaced the combined table."""
+    paper_tables = _import_experiment(monkeypatch, "paper_tables")
+    results = tmp_path / "results"
+    results.mkdir()
+    sweep = json.loads((EXPERIMENTS / "results" / "paper_table_nyc4x4.json").read_text())
+    assert any(r["policy"].startswith("checkpoint:/") for r in sweep["results"])  # absolute, as committed
+    (results / "paper_table_nyc4x4.json").write_text(json.dumps(sweep))
+    for kind in ("gcn", "mlp", "cnn"):
+        (tmp_path / "runs" / f"nyc4x4_{kind}").mkdir(parents=True)
+        (tmp_path / "runs" / f"nyc4x4_{kind}" / "summary.json").write_text("{}")
+    monkeypatch.setattr(paper_tables, "RESULTS", results)
+    monkeypatch.setattr(sys, "argv", ["paper_tables.py", "--cities", "nyc4x4", "--runs", str(tmp_path / "runs"),
+                                      "--report-only"])
+    paper_tables.main()
+    assert not (results / "paper_tables.md").exists()  # a subset: its own file
+    methods = {r["method"]: r["seeds"] for r in json.loads((results / "paper_tables_nyc4x4.json").read_text())["rows"]}
+    assert methods["A2C-GNN"] == methods["A2C-MLP"] == methods["A2C-CNN"] == 3
+    sweep["results"] = [r for r in sweep["results"] if not r["policy"].endswith("nyc4x4_mlp/seed_1")]
+    (results / "paper_table_nyc4x4.json").write_text(json.dumps(sweep))
+    with pytest.raises(SystemExit, match=r"has no row of checkpoint:nyc4x4_mlp/seed_1 \(A2C-MLP\)"):
+        paper_tables.main()
