@@ -21,6 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
+from amodjax.cli.options import positive_int
+
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import markdown_table  # noqa: E402
 
@@ -61,9 +63,9 @@ def probe(flags: str, city: str, steps: int) -> dict:
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--repeats", type=positive_int, default=3)
     p.add_argument("--city", default="grid2x2")
-    p.add_argument("--steps", type=int, default=4)
+    p.add_argument("--steps", type=positive_int, default=4)
     args = p.parse_args()
     sets = flag_sets()
     runs = {name: [] for name in sets}

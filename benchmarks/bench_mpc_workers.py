@@ -20,6 +20,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import DATA_DIR, markdown_table  # noqa: E402
 
 from amodjax.cities import load_scenario  # noqa: E402
+from amodjax.cli.options import positive_int  # noqa: E402
 from amodjax.core.env import EnvConfig  # noqa: E402
 from amodjax.core.episode import episode_keys  # noqa: E402
 from amodjax.policies.mpc import MPCConfig, mpc3_episode, mpc_episode, run_episodes  # noqa: E402
@@ -30,9 +31,9 @@ PLANNERS = {"mpc": mpc_episode, "mpc3": mpc3_episode}
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--scenario", default="nyc4x4")
-    p.add_argument("--episodes", type=int, default=50)
-    p.add_argument("--horizon", type=int, default=MPCConfig.horizon)
-    p.add_argument("--workers", type=int, nargs="+", default=[1, 2])
+    p.add_argument("--episodes", type=positive_int, default=50)
+    p.add_argument("--horizon", type=positive_int, default=MPCConfig.horizon)
+    p.add_argument("--workers", type=positive_int, nargs="+", default=[1, 2])
     args = p.parse_args()
     scenario = load_scenario(args.scenario, data_dir=DATA_DIR)
     keys = episode_keys(1_000_000, args.episodes)

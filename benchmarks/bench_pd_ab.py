@@ -25,6 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 from bench_rebalancing import make_batch
 
+from amodjax.cli.options import positive_int
 from amodjax.solvers import RebalancingSolver, flow_cost, registry
 from amodjax.solvers.common import sanitize
 
@@ -64,7 +65,7 @@ def solver(module, n):
 def main():
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--against", required=True, help="the commit whose pd is compared (e.g. HEAD~1)")
-    p.add_argument("--repeats", type=int, default=5)
+    p.add_argument("--repeats", type=positive_int, default=5)
     p.add_argument("--quick", action="store_true", help="N = 16 and 64 only")
     args = p.parse_args()
     ours, theirs = load_pd(None), load_pd(args.against)

@@ -24,7 +24,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from amodjax.solvers import RebalancingSolver, flow_cost, rebalance
+from amodjax.cli.options import positive_int, seed_arg
+from amodjax.io import atomic_write_text, check_writable
+from amodjax.solvers import RebalancingSolver, available, flow_cost, rebalance
 from amodjax.solvers.exact import rebalancing_lp
 
 BACKENDS = {
@@ -140,20 +142,33 @@ def contract(args) -> dict:
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="small sizes only (< 1 min)")
-    parser.add_argument("--n", type=int, help="one configuration (the contract): regions")
-    parser.add_argument("--batch", type=int, default=1, help="instances solved in one vmapped call")
-    parser.add_argument("--backend", default="default", help="a registered backend or 'default'")
+    parser.add_argument("--n", type=positive_int, help="one configuration (the contract): regions (>= 2)")
+    parser.add_argument("--batch", type=positive_int, default=1, help="instances solved in one vmapped call")
+    parser.add_argument("--backend", default="default", choices=["default", *available()],
+                        help="a registered backend or 'default'")
     parser.add_argument("--instances", choices=sorted(INSTANCES), default="heavy")
     parser.add_argument("--json", type=str, help="write the contract's result here")
-    parser.add_argument("--check", type=int, default=32, help="instances compared with HiGHS (and timed for it)")
-    parser.add_argument("--repeats", type=int, default=3)
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--check", type=positive_int, default=32,
+                        help="instances compared with HiGHS (and timed for it)")
+    parser.add_argument("--repeats", type=positive_int, default=3)
+    parser.add_argument("--seed", type=seed_arg, default=0)
     args = parser.parse_args()
+    contract_only = [f"--{k}" for k in ("batch", "backend", "instances", "json", "check", "repeats", "seed")
+                     if getattr(args, k) != parser.get_default(k)]
+    if args.n is None and contract_only:  # the full sweep would start and ignore them
+        parser.error(f"{', '.join(contract_only)} configure one measurement: give --n too")
+    if args.n is not None and args.n < 2:
+        parser.error(f"--n must be >= 2 (one region has nothing to rebalance), got {args.n}")
+    if args.json:
+        try:  # before the measurement, not after it
+            check_writable(Path(args.json), "--json")
+        except ValueError as e:
+            parser.error(str(e))
     if args.n is not None:
         result = contract(args)
         print(json.dumps(result, indent=2))
         if args.json:
-            Path(args.json).write_text(json.dumps(result, indent=2))
+            atomic_write_text(Path(args.json), json.dumps(result, indent=2))
         return
     sizes = (16, 64) if args.quick else (16, 64, 100, 400)
     batches = (1, 256) if args.quick else (1, 256, 1024)

@@ -32,6 +32,7 @@ import numpy as np  # noqa: E402
 from zero_shot import seeds_arg  # noqa: E402
 
 from amodjax.cli import train  # noqa: E402
+from amodjax.cli.options import positive_int  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "experiments" / "results"
@@ -70,7 +71,7 @@ def spread(values) -> str:
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--seeds", type=seeds_arg, default=5)
-    p.add_argument("--episodes", type=int, default=16_000)
+    p.add_argument("--episodes", type=positive_int, default=16_000)
     p.add_argument("--data-dir", type=Path, default=ROOT.parent / "shared" / "data")
     p.add_argument("--runs", type=Path, default=ROOT / "runs" / "learning", help="where checkpoints go")
     p.add_argument("--only", nargs="*", choices=sorted(RUNS), help="run only these (default: the default list)")

@@ -37,7 +37,7 @@ from zero_shot import require_finished, reuse_compilations, seeds_arg
 
 from amodjax.agents import checkpoint
 from amodjax.cli import evaluate, train
-from amodjax.cli.options import FEATURES_METAVAR, features_arg
+from amodjax.cli.options import FEATURES_METAVAR, features_arg, positive_int
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "experiments" / "results"
@@ -116,13 +116,14 @@ def plot(rows: list[dict], names: dict[str, str], path: Path) -> None:
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--seeds", type=seeds_arg, default=3)
-    p.add_argument("--episodes", type=int, default=16_000, help="training episodes per seed on 4x4 alone")
-    p.add_argument("--multi-episodes", type=int, default=2_000, help="training episodes per seed on 4x4-10x10")
-    p.add_argument("--multi-batch", type=int, default=4, help="episodes per update on 4x4-10x10 (one per city)")
+    p.add_argument("--episodes", type=positive_int, default=16_000, help="training episodes per seed on 4x4 alone")
+    p.add_argument("--multi-episodes", type=positive_int, default=2_000, help="training episodes per seed on 4x4-10x10")
+    p.add_argument("--multi-batch", type=positive_int, default=4,
+                   help="episodes per update on 4x4-10x10 (one per city)")
     p.add_argument("--multi-init", nargs="+", choices=["single", "none"], default=["single"],
                    help="4x4-10x10 runs: from the 4x4 policy of the same seed (single) and/or from scratch (none)")
     p.add_argument("--features", default="scale_free", type=features_arg, metavar=FEATURES_METAVAR)
-    p.add_argument("--granularities", type=int, nargs="+", default=list(range(4, 21, 2)))
+    p.add_argument("--granularities", type=positive_int, nargs="+", default=list(range(4, 21, 2)))
     p.add_argument("--mpc-up-to", type=int, default=8, help="run MPC-standard up to this granularity")
     p.add_argument("--runs", type=Path, default=ROOT / "runs" / "granularity")
     again = p.add_mutually_exclusive_group()

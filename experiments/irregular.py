@@ -29,7 +29,7 @@ from service_area import ROOT, sweep, train_run, write_results
 from zero_shot import gain as pct
 from zero_shot import seeds_arg, spread
 
-from amodjax.cli.options import FEATURES_METAVAR, features_arg
+from amodjax.cli.options import FEATURES_METAVAR, features_arg, positive_int
 
 CITY = "metro8x8[18-21,26-29,34-37,54-55,62-63;knn=3]"
 
@@ -53,7 +53,7 @@ def rows_of(features: str, baselines: dict, runs: dict[str, list[dict]]) -> list
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--seeds", type=seeds_arg, default=3)
-    p.add_argument("--episodes", type=int, default=16_000, help="training episodes per seed")
+    p.add_argument("--episodes", type=positive_int, default=16_000, help="training episodes per seed")
     p.add_argument("--features", nargs="+", default=["paper", "scale_free"], type=features_arg,
                    metavar=FEATURES_METAVAR)
     p.add_argument("--runs", type=Path, default=ROOT / "runs" / "irregular")

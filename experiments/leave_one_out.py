@@ -72,7 +72,7 @@ from zero_shot import gain as pct  # noqa: E402
 
 from amodjax.agents.a2c import RETURNS  # noqa: E402
 from amodjax.cli import train  # noqa: E402
-from amodjax.cli.options import FEATURES_METAVAR, features_arg  # noqa: E402
+from amodjax.cli.options import FEATURES_METAVAR, features_arg, positive_int  # noqa: E402
 from amodjax.core.scenario import ScenarioError  # noqa: E402
 
 LEFT_OUT = ("nyc_brooklyn", "shenzhen_downtown_west", "chicago", "rome")  # see the docstring: the budget
@@ -179,11 +179,11 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--data-dir", type=Path, default=ROOT.parent / "shared" / "data")
     p.add_argument("--seeds", type=seeds_arg, default=DEFAULTS["seeds"])
-    p.add_argument("--episodes", type=int, default=DEFAULTS["episodes"],
+    p.add_argument("--episodes", type=positive_int, default=DEFAULTS["episodes"],
                    help="training episodes per seed, nine-city runs")
-    p.add_argument("--batch", type=int, default=DEFAULTS["batch"],
+    p.add_argument("--batch", type=positive_int, default=DEFAULTS["batch"],
                    help="episodes per update, nine-city runs (divides --episodes)")
-    p.add_argument("--target-episodes", type=int, default=DEFAULTS["target_episodes"],
+    p.add_argument("--target-episodes", type=positive_int, default=DEFAULTS["target_episodes"],
                    help="training episodes per seed, one-city runs")
     p.add_argument("--features", default=DEFAULTS["features"], type=features_arg, metavar=FEATURES_METAVAR)
     p.add_argument("--returns", default=DEFAULTS["returns"], choices=RETURNS,

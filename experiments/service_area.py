@@ -36,7 +36,7 @@ from zero_shot import EVAL_EPISODES, EVAL_SEED, WITHIN_PCT, require_finished, re
 from zero_shot import gain as pct
 
 from amodjax.cli import evaluate, train
-from amodjax.cli.options import FEATURES_METAVAR, features_arg
+from amodjax.cli.options import FEATURES_METAVAR, features_arg, positive_int
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "experiments" / "results"
@@ -113,8 +113,8 @@ def report(features: str, baselines: dict, runs: dict[str, list[dict]], seeds: i
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--seeds", type=seeds_arg, default=3)
-    p.add_argument("--episodes", type=int, default=16_000, help="training episodes per seed on the inner 4x4")
-    p.add_argument("--full-episodes", type=int, default=12_000, help="training episodes per seed on the 8x8")
+    p.add_argument("--episodes", type=positive_int, default=16_000, help="training episodes per seed on the inner 4x4")
+    p.add_argument("--full-episodes", type=positive_int, default=12_000, help="training episodes per seed on the 8x8")
     p.add_argument("--features", nargs="+", default=["paper", "scale_free"], type=features_arg,
                    metavar=FEATURES_METAVAR)
     p.add_argument("--runs", type=Path, default=ROOT / "runs" / "service_area")

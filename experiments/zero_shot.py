@@ -49,7 +49,7 @@ import numpy as np
 from amodjax.agents.a2c import RETURNS
 from amodjax.cities import load_scenario
 from amodjax.cli import evaluate, train
-from amodjax.cli.options import FEATURES_METAVAR, features_arg
+from amodjax.cli.options import FEATURES_METAVAR, features_arg, positive_int
 from amodjax.core.augment import check_spread
 from amodjax.core.scenario import ScenarioError, demand_profile
 
@@ -284,7 +284,7 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--data-dir", type=Path, default=ROOT.parent / "shared" / "data")
     p.add_argument("--seeds", type=seeds_arg, default=DEFAULTS["seeds"])
-    p.add_argument("--episodes", type=int, default=DEFAULTS["episodes"])
+    p.add_argument("--episodes", type=positive_int, default=DEFAULTS["episodes"])
     p.add_argument("--features", nargs="+", default=DEFAULTS["features"], type=features_arg, metavar=FEATURES_METAVAR)
     p.add_argument("--pairs", nargs="+", type=pair_arg, default=DEFAULTS["pairs"], metavar="A:B",
                    help="pairs of cities, each run both ways (default: nyc_brooklyn:shenzhen_downtown_west "
