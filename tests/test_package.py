@@ -80,6 +80,12 @@ def test_front_door_makes_rolls_out_and_evaluates():
 
 
 def test_front_door_errors_name_the_problem():
+    for name, option, message in [("", {}, "a scenario is a name or a path to a JSON file, got ''"),
+                                  ("grid2x2", {"city_seed": 1.5}, r"city_seed must be an integer in \[0, 2\*\*63\)"),
+                                  ("grid2x2", {"city_seed": True}, "city_seed must be an integer"),
+                                  (Path(__file__).parent, {}, "is a directory: name a JSON file")]:
+        with pytest.raises(amodjax.ScenarioError, match=message):
+            amodjax.make(name, **option)
     with pytest.raises(amodjax.ScenarioError, match="unknown scenario 'nowhere'"):
         amodjax.make("nowhere")
     with pytest.raises(ValueError, match="unknown rebalancing backend 'simplex'"):
@@ -101,3 +107,9 @@ def test_front_door_errors_name_the_problem():
         env.reset(amodjax.episode_keys(0, 1)[0], stacked)
     with pytest.raises(TypeError, match=r"policy must be a registered name .* rollout\(\) and batch_rollout"):
         amodjax.evaluate(amodjax.policies.equal_distribution, env, scenario)
+
+
+def test_make_takes_a_path_object_to_a_city_file(data_dir):
+    _, by_path = amodjax.make(data_dir / "scenario_nyc_brooklyn.json", steps=4)  # was a TypeError in the regex
+    _, by_name = amodjax.make(str(data_dir / "scenario_nyc_brooklyn.json"), steps=4)
+    assert by_path.num_regions == by_name.num_regions and by_path.steps == by_name.steps == 4

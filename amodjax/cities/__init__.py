@@ -15,6 +15,7 @@ new generator in :mod:`amodjax.cities.synthetic` plus its name pattern here.
 
 from __future__ import annotations
 
+import numbers
 import os
 import re
 from pathlib import Path
@@ -101,6 +102,12 @@ def load_scenario(
     :func:`default_data_dir`) holds the presets' files.  Raises :class:`ScenarioError` naming the
     problem for an unknown or malformed scenario.
     """
+    if isinstance(name, os.PathLike):  # a pathlib.Path to a file, as data_dir takes one
+        name = os.fspath(name)
+    if not isinstance(name, str) or not name.strip():
+        raise ScenarioError(f"a scenario is a name or a path to a JSON file, got {name!r}")
+    if isinstance(city_seed, bool) or not isinstance(city_seed, numbers.Integral) or not 0 <= city_seed < 2**63:
+        raise ScenarioError(f"city_seed must be an integer in [0, 2**63), got {city_seed!r}")
     if (m := SUBCITY.match(name)) and not Path(name).exists():
         regions, knn = parse_subcity(m["spec"], name)
         base = load_scenario(m["base"], data_dir=data_dir, demand_ratio=demand_ratio, json_hr=json_hr,
@@ -126,6 +133,8 @@ def load_scenario(
     path = Path(name)
     if path.suffix == ".json" and not path.is_file():
         raise ScenarioError(f"{path}: file not found")
+    if path.is_dir():
+        raise ScenarioError(f"{path} is a directory: name a JSON file, a preset or a synthetic city")
     if path.suffix == ".json" or path.exists():
         from amodjax.cities.city_json import load_city
 

@@ -28,6 +28,8 @@ reference loses vehicles when two trips of one pair arrive in the same step; we 
 
 from __future__ import annotations
 
+import math
+import numbers
 from dataclasses import asdict, dataclass, field, fields
 from typing import Literal, get_args
 
@@ -66,10 +68,19 @@ class EnvConfig:
         if self.matching_objective not in MATCHING_OBJECTIVES:
             raise ValueError(f"matching_objective must be one of {MATCHING_OBJECTIVES}, "
                              f"got {self.matching_objective!r}")
-        if self.arrival_delay not in (0, 1):
+        for name in ("clip_matching_reward", "demand_balance"):  # "no" or "false" would count as true
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"{name} must be True or False, got {getattr(self, name)!r}")
+        if isinstance(self.arrival_delay, bool) or not isinstance(self.arrival_delay, numbers.Integral) \
+                or self.arrival_delay not in (0, 1):
             raise ValueError(f"arrival_delay must be 0 or 1, got {self.arrival_delay!r}")
-        if self.lookahead < 0:
-            raise ValueError(f"lookahead must be >= 0, got {self.lookahead}")
+        if isinstance(self.lookahead, bool) or not isinstance(self.lookahead, numbers.Integral) or self.lookahead < 0:
+            raise ValueError(f"lookahead must be an integer >= 0, got {self.lookahead!r}")
+        if (isinstance(self.feature_scale, bool) or not isinstance(self.feature_scale, numbers.Real)
+                or not math.isfinite(self.feature_scale) or self.feature_scale <= 0):
+            raise ValueError(f"feature_scale must be a finite number > 0, got {self.feature_scale!r}")
+        for name, kind in (("arrival_delay", int), ("lookahead", int), ("feature_scale", float)):  # NumPy scalars:
+            object.__setattr__(self, name, kind(getattr(self, name)))  # as Python's, for checkpoints' JSON
         if self.features not in FEATURES:
             raise ValueError(f"features must be one of {FEATURES}, got {self.features!r}")
 

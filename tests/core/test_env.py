@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import json
+import re
+
 import chex
 import jax
 import jax.numpy as jnp
@@ -361,3 +364,23 @@ def test_ed_floors_stay_within_a_vehicle_of_float64_up_to_the_largest_fleet(regi
         assert desired.sum() <= total
     idle = np.array([4_000_000, 4_000_000, 4_000_000, 4_000_003], np.int32)
     np.testing.assert_array_equal(desired_counts(np.full(4, 0.25, np.float32), idle, np.ones(4, bool)), 4_000_000)
+
+
+@pytest.mark.parametrize("option, message", [
+    ({"feature_scale": float("nan")}, "feature_scale must be a finite number > 0, got nan"),  # every feature NaN
+    ({"feature_scale": 0}, "feature_scale must be a finite number > 0, got 0"),
+    ({"lookahead": 2.5}, "lookahead must be an integer >= 0, got 2.5"),
+    ({"lookahead": "3"}, "lookahead must be an integer >= 0, got '3'"),
+    ({"arrival_delay": 1.0}, "arrival_delay must be 0 or 1, got 1.0"),
+    ({"clip_matching_reward": "no"}, "clip_matching_reward must be True or False, got 'no'"),  # was taken as True
+    ({"demand_balance": "false"}, "demand_balance must be True or False, got 'false'"),
+])
+def test_environment_options_of_the_wrong_kind_are_refused_naming_them(option, message):
+    with pytest.raises(ValueError, match=re.escape(message)):
+        E.EnvConfig(**option)
+
+
+def test_numpy_scalars_are_kept_as_python_numbers_so_checkpoints_stay_json():
+    config = E.EnvConfig(lookahead=np.int64(3), arrival_delay=np.int32(0), feature_scale=np.float64(0.5))
+    assert json.loads(json.dumps(config.to_dict()))["lookahead"] == 3 and config == E.EnvConfig(
+        lookahead=3, arrival_delay=0, feature_scale=0.5)
