@@ -66,6 +66,12 @@ def kept_policies(seed_dir: Path) -> tuple[list[int], dict[str, np.ndarray]]:
     return updates, {s: np.array([float(r[f"gain_vs_ed_pct:{s}"]) for r in rows]) for s in sets}
 
 
+def seed_directories(run: Path) -> list[Path]:
+    """``run``'s ``seed_<s>/`` directories by seed (other names beside them are not seeds)."""
+    seeds = [d for d in run.glob("seed_*") if d.is_dir() and d.name.removeprefix("seed_").isdigit()]
+    return sorted(seeds, key=lambda d: int(d.name.removeprefix("seed_")))
+
+
 def rule_sets(meta: dict, sets: list[str]) -> dict[str, list[str]]:
     """The validation sets each rule averages, for the rules this run can apply."""
     held_out = meta["validation"].get("scenarios", [])
@@ -117,12 +123,22 @@ def main() -> None:
     start = time.perf_counter()
     if not args.run.is_dir():
         p.error(f"--run {args.run} is not a directory")
-    seed_dirs = sorted(args.run.glob("seed_*"), key=lambda d: int(d.name.split("_")[1]))
+    seed_dirs = seed_directories(args.run)
     if len(seed_dirs) < 2:
         p.error(f"{args.run} holds no run of several seeds (seed_<s>/): train with --seeds K >= 2")
+    if unfinished := [d for d in seed_dirs if not (d / "summary.json").is_file()]:
+        p.error(f"{unfinished[0]} has no summary.json: the run is not finished (train.py --resume finishes it)")
     summary = json.loads((seed_dirs[0] / "summary.json").read_text())
     if args.target in summary["cities"] or args.target in summary["config"]["validation"].get("scenarios", []):
         p.error(f"--target {args.target} was trained or validated on: pick a city the run never saw")
+    if args.target_run is not None:  # before the evaluations, not after them
+        target_seeds = seed_directories(args.target_run) if args.target_run.is_dir() else []
+        if not target_seeds or any(not (d / "summary.json").is_file() for d in target_seeds):
+            p.error(f"--target-run {args.target_run} holds no finished run of seeds (seed_<s>/summary.json)")
+        trained_on = json.loads((target_seeds[0] / "summary.json").read_text()).get("cities")
+        if trained_on is not None and trained_on != [args.target]:
+            p.error(f"--target-run {args.target_run} was trained on {' '.join(trained_on)}, not on the target "
+                    f"{args.target}")
     try:
         target = load_scenario(args.target, data_dir=args.data_dir)
     except ScenarioError as e:
@@ -142,7 +158,7 @@ def main() -> None:
         scores[rule] = [np.mean([s["validation"][v] for v in sets], 0) for s in per_seed]
     reference = None
     if args.target_run is not None:
-        seeds = len(list(args.target_run.glob("seed_*")))  # as many as that run has
+        seeds = len(target_seeds)  # as many as that run has
         got = evaluate_on(args.target, {"target": args.target_run}, seeds, args.data_dir,
                           args.run / f"target_run_on_{args.target}.json")
         reference = float(gain(got["target"], got["ed"]).mean())

@@ -261,9 +261,13 @@ def test_model_selection_rules_pick_their_best_validation_and_the_target_bounds_
                        "--val-episodes", "2", "--no-progress", "--keep-validated", "--val-demand-spread", "1",
                        "--val-scenario", "grid3x2", "--out", str(run)]) == 0
     module = _import_experiment(monkeypatch, "model_selection")
-    reference = tmp_path / "reference"  # "policies trained on the target": here one seed, fewer than the run's
-    reference.mkdir()
-    (reference / "seed_0").symlink_to(run / "seed_0")
+    # "policies trained on the target": here one seed, fewer than the run's, of the run itself, recorded as the target's
+    (reference := tmp_path / "reference" / "seed_0").mkdir(parents=True)
+    for f in ("checkpoint_best.msgpack", "checkpoint_last.msgpack"):
+        (reference / f).symlink_to(run / "seed_0" / f)
+    recorded = json.loads((run / "seed_0" / "summary.json").read_text())
+    (reference / "summary.json").write_text(json.dumps({**recorded, "cities": ["grid3x3"]}))
+    reference = reference.parent
     monkeypatch.setattr(sys, "argv", ["model_selection.py", "--run", str(run), "--target", "grid3x3",
                                       "--target-run", str(reference), "--results-dir", str(tmp_path)])
     module.main()
@@ -412,3 +416,26 @@ def test_paper_tables_report_only_reads_the_committed_sweeps_in_any_checkout(tmp
     (results / "paper_table_nyc4x4.json").write_text(json.dumps(sweep))
     with pytest.raises(SystemExit, match=r"has no row of checkpoint:nyc4x4_mlp/seed_1 \(A2C-MLP\)"):
         paper_tables.main()
+
+
+def test_model_selection_checks_its_runs_before_any_evaluation(tmp_path, monkeypatch, capsys):
+    """A half-finished run, a stray seed_x/, and a --target-run that is not a finished run on the target gave
+    tracebacks (some after every evaluation) or a gap to policies of another city."""
+    def run(path, city, seeds=(0, 1)):
+        for s in seeds:
+            (path / f"seed_{s}").mkdir(parents=True)
+            (path / f"seed_{s}" / "summary.json").write_text(json.dumps(
+                {"cities": [city], "config": {"validation": {}}}))
+        return path
+
+    source = run(tmp_path / "source", "grid2x2")
+    (source / "seed_x").mkdir()  # not a seed: ignored
+    common = ["--run", str(source), "--target", "grid3x3"]
+    err = _refused(monkeypatch, capsys, "model_selection", *common, "--target-run", str(tmp_path / "absent"))
+    assert f"--target-run {tmp_path / 'absent'} holds no finished run of seeds" in err
+    other = run(tmp_path / "other", "grid2x3")
+    err = _refused(monkeypatch, capsys, "model_selection", *common, "--target-run", str(other))
+    assert f"--target-run {other} was trained on grid2x3, not on the target grid3x3" in err
+    (source / "seed_1" / "summary.json").unlink()
+    err = _refused(monkeypatch, capsys, "model_selection", *common)
+    assert f"{source / 'seed_1'} has no summary.json: the run is not finished" in err
