@@ -33,7 +33,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-from zero_shot import require_finished, reuse_compilations, seeds_arg
+from zero_shot import check_budget, reuse_compilations, seeds_arg
 
 from amodjax.agents import checkpoint
 from amodjax.cli import evaluate, train
@@ -47,8 +47,8 @@ EVAL_SEED = 1_000_000  # train.py's held-out evaluation demand seeds
 
 def train_run(name: str, cities: list[str], episodes: int, batch: int, args, init: Path | None = None) -> Path:
     out = args.runs / name
-    if args.report_only:
-        return require_finished(out)
+    if args.report_only:  # the tables label the runs with these options: the runs must have them
+        return check_budget(out, episodes, seeds=args.seeds, features=args.features, cities=cities, batch=batch)
     again = "--resume" if args.resume and (out / "seed_0" / checkpoint.LAST).exists() else "--overwrite"
     rc = train.main(["--scenario", *cities, "--solver", "pd", "--features", args.features,
                      "--episodes", str(episodes), "--seeds", str(args.seeds), "--batch", str(batch),

@@ -32,7 +32,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-from zero_shot import EVAL_EPISODES, EVAL_SEED, WITHIN_PCT, require_finished, reuse_compilations, seeds_arg, spread
+from zero_shot import EVAL_EPISODES, EVAL_SEED, WITHIN_PCT, check_budget, reuse_compilations, seeds_arg, spread
 from zero_shot import gain as pct
 
 from amodjax.cli import evaluate, train
@@ -49,8 +49,8 @@ SOLVER = "pd"  # exact, and ~2.5x faster than the default ssp at 64 regions (RES
 
 def train_run(city: str, out: Path, features: str, episodes: int, args) -> Path:
     """A2C-GNN on ``city`` with seeds 0 .. args.seeds - 1 into ``out`` (``--report-only``: the run already there)."""
-    if args.report_only:
-        return require_finished(out)
+    if args.report_only:  # the tables label the runs with these options: the runs must have them
+        return check_budget(out, episodes, seeds=args.seeds, features=features, cities=[city])
     rc = train.main(["--scenario", city, "--solver", SOLVER, "--features", features, "--episodes", str(episodes),
                      "--seeds", str(args.seeds), "--out", str(out), "--overwrite", "--no-progress"])
     if rc != 0:

@@ -112,15 +112,6 @@ def check_budget(out: Path, episodes: int, returns: str = "episode", demand_spre
     return out
 
 
-def require_finished(out: Path) -> Path:
-    """``out`` if it holds a finished run (its ``summary.json``); for ``--report-only``, a SystemExit naming it if
-    not, before any evaluation."""
-    if not (out / "summary.json").exists():
-        raise SystemExit(f"{out} holds no finished run: --report-only evaluates the runs in --runs; run without it "
-                         "to train them")
-    return out
-
-
 def check_demand_spread(parser: argparse.ArgumentParser, demand_spread: float, option: str = "--demand-spread") -> None:
     """``--demand-spread`` (or ``option``): in ``[0, MAX_SPREAD]`` (:func:`amodjax.core.augment.check_spread`), or the
     parser's error (exit status 2)."""
@@ -191,8 +182,11 @@ def evaluate_on(target: str, runs: dict[str, Path], seeds: int, data_dir: Path, 
 def pair_arg(text: str) -> tuple[str, str]:
     """``--pairs``: ``A:B``, two different cities."""
     a, sep, b = text.partition(":")
-    if not sep or not a or not b or a == b:
+    if not sep or not a or not b or a == b or ":" in b:
         raise argparse.ArgumentTypeError(f"write a pair of two different cities as A:B, got {text!r}")
+    if paths := [c for c in (a, b) if "/" in c or c.endswith(".json")]:  # they name the runs' directories
+        raise argparse.ArgumentTypeError(f"{paths[0]}: the cities name the runs and the tables, so they are presets "
+                                         "or synthetic names, not files (train.py and evaluate.py take files)")
     return a, b
 
 
@@ -305,6 +299,8 @@ def main() -> None:
                    help="reuse the finished runs in --runs of this budget and these options instead of retraining "
                         "them (training is deterministic on one machine and number of devices)")
     args = p.parse_args()
+    if args.report_only and args.reuse:
+        p.error("--report-only and --reuse: give one (--report-only trains nothing)")
     check_demand_spread(p, args.demand_spread)
     check_demand_spread(p, args.val_demand_spread, "--val-demand-spread")
     pairs = [tuple(pair) for pair in args.pairs]

@@ -368,6 +368,9 @@ def test_report_only_without_the_runs_stops_before_any_evaluation(script, run, t
     ("mpc_horizon", ["--horizons", "0"], "argument --horizons: must be an integer >= 1, got 0"),
     ("model_selection", ["--run", "/nonexistent", "--target", "rome"], "--run /nonexistent is not a directory"),
     ("cql_study", ["--scenario", "atlantis"], "--scenario: unknown scenario 'atlantis'"),
+    ("zero_shot", ["--report-only", "--reuse"], "--report-only and --reuse: give one"),
+    ("zero_shot", ["--pairs", "a:b:c"], "write a pair of two different cities as A:B, got 'a:b:c'"),
+    ("zero_shot", ["--pairs", "x/city.json:grid2x2"], "x/city.json: the cities name the runs and the tables"),
 ])
 def test_bad_counts_runs_and_cities_are_refused_before_any_measurement(script, args, message, monkeypatch, capsys):
     assert message in _refused(monkeypatch, capsys, script, *args)
@@ -439,3 +442,15 @@ def test_model_selection_checks_its_runs_before_any_evaluation(tmp_path, monkeyp
     (source / "seed_1" / "summary.json").unlink()
     err = _refused(monkeypatch, capsys, "model_selection", *common)
     assert f"{source / 'seed_1'} has no summary.json: the run is not finished" in err
+
+
+def test_service_area_report_only_refuses_runs_of_another_budget_than_its_table_would_say(tmp_path, monkeypatch):
+    """--report-only labelled 8-episode runs "16000 episodes": the runs' own budget must be the one asked for."""
+    main = _import_experiment(monkeypatch, "service_area").main
+    for run in ("inner4x4", "full8x8"):
+        (tmp_path / "paper" / run).mkdir(parents=True)
+        (tmp_path / "paper" / run / "summary.json").write_text(json.dumps({"episodes": 8, "seeds": [0, 1]}))
+    monkeypatch.setattr(sys, "argv", ["service_area.py", "--runs", str(tmp_path), "--report-only", "--seeds", "2",
+                                      "--features", "paper"])
+    with pytest.raises(SystemExit, match=r"inner4x4 was trained for 8 episodes, not the 16000 this report would say"):
+        main()
