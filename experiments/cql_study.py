@@ -26,9 +26,9 @@ from pathlib import Path
 
 import jax
 import numpy as np
+from zero_shot import seeds_arg
 
 from amodjax.cities import load_scenario
-from amodjax.cli.options import positive_int
 from amodjax.core.env import AMoDEnv
 from amodjax.core.scenario import ScenarioError
 from amodjax.eval.evaluation import evaluate_policy
@@ -54,9 +54,11 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--data-dir", type=Path, default=ROOT.parent / "shared" / "data")
     p.add_argument("--scenario", default="nyc_brooklyn")
-    p.add_argument("--seeds", type=positive_int, default=3)
-    p.add_argument("--only", nargs="*", choices=sorted(SETTINGS))
+    p.add_argument("--seeds", type=seeds_arg, default=3)
+    p.add_argument("--only", nargs="+", choices=sorted(SETTINGS), help="these settings only (default: all)")
     args = p.parse_args()
+    if "/" in args.scenario or args.scenario.endswith(".json"):  # it names the results file
+        p.error(f"--scenario {args.scenario}: the results are named by the city, so a preset or synthetic name")
     try:
         scenario = load_scenario(args.scenario, data_dir=args.data_dir)
     except ScenarioError as e:

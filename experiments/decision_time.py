@@ -29,7 +29,7 @@ import numpy as np
 
 import amodjax
 from amodjax.agents.a2c import A2C, A2CConfig
-from amodjax.cli.options import positive_int
+from amodjax.cli.options import positive_float, positive_int
 from amodjax.core.actions import desired_counts
 from amodjax.core.demand import episode_requests
 from amodjax.core.env import matching_step, observe
@@ -138,7 +138,7 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--stations", type=positive_int, nargs="+", default=[16, 64, 144, 256, 400])
     p.add_argument("--mpc-horizon", type=positive_int, default=30)
-    p.add_argument("--mpc-time-limit", type=float, default=120.0, help="seconds per MPC-standard solve")
+    p.add_argument("--mpc-time-limit", type=positive_float, default=120.0, help="seconds per MPC-standard solve")
     p.add_argument("--repeats", type=positive_int, default=20)
     p.add_argument("--out", type=Path, default=ROOT / "experiments" / "results" / "decision_time")
     args = p.parse_args()

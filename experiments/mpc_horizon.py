@@ -17,6 +17,7 @@ import numpy as np
 
 from amodjax.cities.city_json import load_city
 from amodjax.cli.options import positive_int
+from amodjax.core.scenario import ScenarioError
 from amodjax.policies.mpc import MPCConfig, mpc_episodes
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -28,7 +29,10 @@ def main() -> None:
     p.add_argument("--episodes", type=positive_int, default=4)
     p.add_argument("--horizons", type=positive_int, nargs="+", default=[10, 20, 30, 60])
     args = p.parse_args()
-    scenario = load_city(args.data_dir / "scenario_nyc4x4_reconstructed.json", 0.5, 7, 3, 0.5, 60)
+    try:
+        scenario = load_city(args.data_dir / "scenario_nyc4x4_reconstructed.json", 0.5, 7, 3, 0.5, 60)
+    except ScenarioError as e:
+        p.error(f"--data-dir: {e}")
     keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.key(100), i))(np.arange(args.episodes))
     rows = []
     for h in args.horizons:

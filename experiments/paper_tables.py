@@ -37,7 +37,9 @@ from zero_shot import seeds_arg
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from amodjax.cities import load_scenario  # noqa: E402
 from amodjax.cli import evaluate, train  # noqa: E402
+from amodjax.core.scenario import ScenarioError  # noqa: E402
 
 RESULTS = ROOT / "experiments" / "results"
 CITIES = ("nyc4x4", "nyc_brooklyn", "shenzhen_downtown_west")
@@ -160,6 +162,11 @@ def main() -> None:
     p.add_argument("--runs", type=Path, default=ROOT / "runs" / "paper", help="where the checkpoints go")
     p.add_argument("--report-only", action="store_true", help="no training or evaluation: rebuild the summary")
     args = p.parse_args()
+    for city in args.cities:  # an unknown city fails now, not after the others have trained
+        try:
+            load_scenario(city, data_dir=args.data_dir)
+        except ScenarioError as e:
+            p.error(f"--cities: {e}")
     t0 = time.perf_counter()
     rows, bracket = [], {}
     for city in args.cities:

@@ -366,8 +366,15 @@ def test_report_only_without_the_runs_stops_before_any_evaluation(script, run, t
     ("decision_time", ["--stations", "16", "-4"], "argument --stations: must be an integer >= 1, got -4"),
     ("decision_time", ["--stations", "16", "15"], "--stations 15 is not a square"),
     ("mpc_horizon", ["--horizons", "0"], "argument --horizons: must be an integer >= 1, got 0"),
+    ("mpc_horizon", ["--data-dir", "/nonexistent"], "--data-dir: /nonexistent/scenario_nyc4x4_reconstructed.json"),
+    ("decision_time", ["--mpc-time-limit", "-1"], "argument --mpc-time-limit: must be a finite number > 0, got -1"),
+    ("decision_time", ["--mpc-time-limit", "nan"], "must be a finite number > 0, got nan"),  # meant no limit
     ("model_selection", ["--run", "/nonexistent", "--target", "rome"], "--run /nonexistent is not a directory"),
     ("cql_study", ["--scenario", "atlantis"], "--scenario: unknown scenario 'atlantis'"),
+    ("paper_tables", ["--cities", "nyc4x4", "nowhere"], "--cities: unknown scenario 'nowhere'"),
+    ("cql_study", ["--scenario", "x/city.json"], "--scenario x/city.json: the results are named by the city"),
+    ("cql_study", ["--seeds", "1"], "--seeds: must be >= 2"),  # printed "± nan"
+    ("cql_study", ["--only"], "--only: expected at least one argument"),  # ran all eight settings
     ("zero_shot", ["--report-only", "--reuse"], "--report-only and --reuse: give one"),
     ("zero_shot", ["--pairs", "a:b:c"], "write a pair of two different cities as A:B, got 'a:b:c'"),
     ("zero_shot", ["--pairs", "x/city.json:grid2x2"], "x/city.json: the cities name the runs and the tables"),

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import math
 from pathlib import Path
 
 from amodjax import solvers
@@ -36,6 +37,17 @@ def positive_int(text: str) -> int:
 
 
 FEATURES_METAVAR = "{" + ",".join(f.replace("_", "-") for f in FEATURES) + "}"  # as --help spells them
+
+
+def positive_float(text: str) -> float:
+    """An argparse type: a finite number > 0 (a time limit, a rate)."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a number > 0, got {text!r}") from None
+    if not math.isfinite(value) or value <= 0:
+        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text}")
+    return value
 
 
 def features_arg(text: str) -> str:
