@@ -494,10 +494,12 @@ def check_compatible(meta: dict, env: AMoDEnv, scenario: Scenario, what: str = "
     Raises ``ValueError`` naming each differing environment field, or the network's size /
     grid constraint that the scenario breaks.
     """
-    config = A2CConfig.from_dict(meta["a2c"])
-    if "env" not in meta:
-        raise ValueError(f"{what} has no environment configuration (written by an older version): retrain it")
-    trained = EnvConfig.from_dict(meta["env"])
+    if "env" not in meta or "a2c" not in meta:
+        raise ValueError(f"{what} has no environment or A2C configuration (written by an older version): retrain it")
+    try:
+        config, trained = A2CConfig.from_dict(meta["a2c"]), EnvConfig.from_dict(meta["env"])
+    except (TypeError, ValueError) as e:  # a field this version does not know, or a value it refuses
+        raise ValueError(f"{what}: its recorded configuration is not one this version runs ({e})") from None
     # the networks do not depend on the rebalancing solver that reaches their desired counts: any may run them
     diff = [d for d in trained.differences(env.config) if not d.startswith("solver.")]
     if diff:

@@ -102,7 +102,10 @@ def _read(path: Path) -> tuple[dict, dict]:
         blob = f.read()
     try:
         raw = serialization.msgpack_restore(blob)
-        return raw["state"], json.loads(raw["meta"])
+        state, meta = raw["state"], json.loads(raw["meta"])
+        if not isinstance(meta, dict):
+            raise TypeError("metadata is not a record")
+        return state, meta
     except Exception as e:  # truncated, random bytes, another msgpack file: all mean "not a checkpoint"
         raise ValueError(f"{path}: not a readable amodjax checkpoint (truncated or corrupt? "
                          f"{type(e).__name__})") from None

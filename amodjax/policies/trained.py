@@ -32,7 +32,10 @@ def trained_env_config(name: str) -> EnvConfig | None:
     meta = checkpoint.load_meta(file)
     if "env" not in meta:
         raise ValueError(f"{file} has no environment configuration (written by an older version): retrain it")
-    return EnvConfig.from_dict(meta["env"])
+    try:
+        return EnvConfig.from_dict(meta["env"])
+    except (TypeError, ValueError) as e:  # a field this version does not know, or a value it refuses
+        raise ValueError(f"{file}: its recorded configuration is not one this version runs ({e})") from None
 
 
 def check_fits(name: str, env, scenario) -> None:

@@ -5,11 +5,13 @@ from __future__ import annotations
 import csv
 import dataclasses
 import json
+import re
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from flax import serialization
 
 from amodjax.agents import checkpoint
 from amodjax.agents.a2c import (
@@ -398,6 +400,22 @@ def test_a_corrupt_checkpoint_is_named(tmp_path):
     path.write_bytes(b"\x93\x01not a checkpoint")
     with pytest.raises(ValueError, match="bad.msgpack: not a readable amodjax checkpoint"):
         checkpoint.load_meta(path)
+    # readable, but not what this version records: each named with the file
+    from amodjax.policies.trained import trained_env_config
+
+    _, init, _ = make_train(TINY, AMoDEnv())
+    state = init(jax.random.key(0), CITY)
+    for meta, message in [([1, 2], "not a readable amodjax checkpoint"),
+                          ({"a2c": TINY.to_dict(), "env": {**AMoDEnv().config.to_dict(), "features": "xyz"}},
+                           "its recorded configuration is not one this version runs (features must be one of"),
+                          ({"a2c": TINY.to_dict(), "env": {**AMoDEnv().config.to_dict(), "speed": 3}},
+                           "its recorded configuration is not one this version runs (unknown environment option")]:
+        checkpoint.save(path, state, meta if isinstance(meta, dict) else {})
+        if not isinstance(meta, dict):  # a metadata list, written by hand
+            raw = serialization.msgpack_restore(path.read_bytes())
+            path.write_bytes(serialization.msgpack_serialize({**raw, "meta": json.dumps(meta)}))
+        with pytest.raises(ValueError, match=f"bad.msgpack.*{re.escape(message)}"):
+            trained_env_config(f"checkpoint:{path}")
 
 
 @pytest.mark.parametrize("fraction", [0.0, 1.0])
