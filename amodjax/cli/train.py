@@ -66,7 +66,7 @@ from amodjax.cli.options import add_scenario_args, env_config_from_args, scenari
 from amodjax.configs import differences
 from amodjax.core.augment import check_spread, reweight_demand, with_headroom
 from amodjax.core.env import AMoDEnv, EnvConfig
-from amodjax.core.episode import ACTION_MODES, batch_rollout, episode_keys, episode_totals
+from amodjax.core.episode import ACTION_MODES, batch_rollout, episode_keys, episode_totals, seed_key
 from amodjax.core.scenario import Scenario, ScenarioError, city, stack
 from amodjax.eval.evaluation import episode_sharding, summarize
 from amodjax.io import atomic_write_text, check_directory_writable
@@ -441,7 +441,7 @@ def prepare(args: argparse.Namespace) -> Run:
                          "--overwrite to start afresh, or another --out")
     agent = A2C(config, env)
     # initialised on this process alone (placed on the devices of the run once every process agrees)
-    state = jax.jit(jax.vmap(agent.init, in_axes=(0, None)))(jnp.stack([jax.random.key(s) for s in seeds]),
+    state = jax.jit(jax.vmap(agent.init, in_axes=(0, None)))(jnp.stack([seed_key(s) for s in seeds]),
                                                              scenario)
     if inits is not None and not args.resume:  # a resumed run continues from its own checkpoints
         state = warm_start(state, inits, config, env)

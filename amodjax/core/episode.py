@@ -13,6 +13,7 @@ of the batch size).  An episode key splits into the demand (reset) key and one k
 
 from __future__ import annotations
 
+import numbers
 from collections.abc import Callable
 from typing import Any, Literal, get_args
 
@@ -30,9 +31,26 @@ ActionMode = Literal["mean", "sample"]  # a stochastic policy acts with its mean
 ACTION_MODES: tuple[str, ...] = get_args(ActionMode)
 
 
+def seed_key(seed: int) -> jax.Array:
+    """``jax.random.key(seed)`` for any seed in [0, 2**63).  JAX's default keys keep only the low 32 bits of a
+    seed (``key(2**32)`` is ``key(0)``), so the high half is folded in; a seed below 2**32 keeps its key."""
+    if isinstance(seed, bool) or not isinstance(seed, numbers.Integral) or not 0 <= seed < 2**63:
+        raise ValueError(f"seed must be an integer in [0, 2**63), got {seed!r}")
+    return fold_high_bits(jax.random.key(int(seed) % 2**32), seed)
+
+
+def fold_in_seed(key: jax.Array, seed: int) -> jax.Array:
+    """``jax.random.fold_in(key, seed)`` for any seed in [0, 2**63) (``fold_in`` takes 32 bits)."""
+    return fold_high_bits(jax.random.fold_in(key, int(seed) % 2**32), seed)
+
+
+def fold_high_bits(key: jax.Array, seed: int) -> jax.Array:
+    return jax.random.fold_in(key, int(seed) >> 32) if int(seed) >> 32 else key
+
+
 def episode_keys(seed: int, episodes: int) -> jax.Array:
-    """(episodes,) keys; key ``i`` = ``fold_in(key(seed), i)``: independent of the batch size."""
-    base = jax.random.key(seed)
+    """(episodes,) keys; key ``i`` = ``fold_in(key(seed), i)`` (:func:`seed_key`): independent of the batch size."""
+    base = seed_key(seed)
     return jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.arange(episodes))
 
 

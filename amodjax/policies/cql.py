@@ -71,7 +71,7 @@ import numpy as np
 from flax import struct
 
 from amodjax.core.env import AMoDEnv, EnvState, matching_reward
-from amodjax.core.episode import Policy, Transition, batch_rollout, episode_keys
+from amodjax.core.episode import Policy, Transition, batch_rollout, episode_keys, fold_in_seed
 from amodjax.core.scenario import Scenario
 from amodjax.policies.heuristics import equal_distribution
 from amodjax.policies.registry import PolicyContext, policy
@@ -441,7 +441,7 @@ def _cql(context: PolicyContext, arg: str | None) -> Policy:
     cache_key = (id(context.scenario), config.episodes, seed, context.env.config)
     cached = _TRAINED.get(cache_key)
     if cached is None or cached[0] is not context.scenario:
-        table = train_cql(context.env, context.scenario, jax.random.fold_in(jax.random.key(TRAINING_SEED), seed),
+        table = train_cql(context.env, context.scenario, fold_in_seed(jax.random.key(TRAINING_SEED), seed),
                           config)
         cached = _TRAINED[cache_key] = (context.scenario, cql_policy(table))
     return cached[1]

@@ -384,3 +384,16 @@ def test_numpy_scalars_are_kept_as_python_numbers_so_checkpoints_stay_json():
     config = E.EnvConfig(lookahead=np.int64(3), arrival_delay=np.int32(0), feature_scale=np.float64(0.5))
     assert json.loads(json.dumps(config.to_dict()))["lookahead"] == 3 and config == E.EnvConfig(
         lookahead=3, arrival_delay=0, feature_scale=0.5)
+
+
+def test_seeds_past_32_bits_give_their_own_episodes_and_smaller_ones_keep_theirs():
+    """``jax.random.key`` keeps a seed's low 32 bits: --seed 2**32 repeated --seed 0's demand, so a "held-out" seed
+    could reuse another's."""
+    from amodjax.core.episode import episode_keys, seed_key
+
+    data = {s: np.asarray(jax.random.key_data(episode_keys(s, 3))) for s in (0, 5, 2**32, 2**32 + 5, 2**62)}
+    assert len({d.tobytes() for d in data.values()}) == len(data)
+    np.testing.assert_array_equal(jax.random.key_data(seed_key(5)), jax.random.key_data(jax.random.key(5)))
+    for bad in (-1, 2**63, 1.5, True):
+        with pytest.raises(ValueError, match=r"seed must be an integer in \[0, 2\*\*63\)"):
+            seed_key(bad)
