@@ -28,20 +28,20 @@ reference loses vehicles when two trips of one pair arrive in the same step; we 
 
 from __future__ import annotations
 
-import math
 import numbers
 from dataclasses import asdict, dataclass, field, fields
 from typing import Literal, get_args
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
 from amodjax.configs import differences
 from amodjax.core.actions import desired_counts, is_valid_action
 from amodjax.core.demand import requests_at
 from amodjax.core.matching import match
-from amodjax.core.scenario import Scenario, check_one_city
+from amodjax.core.scenario import MAX_TIME_STEPS, Scenario, check_one_city
 from amodjax.core.sums import ordered_sum
 from amodjax.solvers import RebalancingSolver, rebalance
 
@@ -49,6 +49,9 @@ MatchingObjective = Literal["price", "profit"]  # reference CPLEX model (price) 
 MATCHING_OBJECTIVES: tuple[str, ...] = get_args(MatchingObjective)
 Features = Literal["paper", "scale_free"]  # node features: the reference's, or free of fleet and price scales
 FEATURES: tuple[str, ...] = get_args(Features)
+
+
+FLOAT32_TINY, FLOAT32_MAX = float(np.finfo(np.float32).tiny), float(np.finfo(np.float32).max)
 
 
 @dataclass(frozen=True)
@@ -74,11 +77,13 @@ class EnvConfig:
         if isinstance(self.arrival_delay, bool) or not isinstance(self.arrival_delay, numbers.Integral) \
                 or self.arrival_delay not in (0, 1):
             raise ValueError(f"arrival_delay must be 0 or 1, got {self.arrival_delay!r}")
-        if isinstance(self.lookahead, bool) or not isinstance(self.lookahead, numbers.Integral) or self.lookahead < 0:
-            raise ValueError(f"lookahead must be an integer >= 0, got {self.lookahead!r}")
+        if (isinstance(self.lookahead, bool) or not isinstance(self.lookahead, numbers.Integral)
+                or not 0 <= self.lookahead <= MAX_TIME_STEPS):  # (N, 1 + 2L) features: past a city's times, zeros
+            raise ValueError(f"lookahead must be an integer in [0, {MAX_TIME_STEPS}], got {self.lookahead!r}")
         if (isinstance(self.feature_scale, bool) or not isinstance(self.feature_scale, numbers.Real)
-                or not math.isfinite(self.feature_scale) or self.feature_scale <= 0):
-            raise ValueError(f"feature_scale must be a finite number > 0, got {self.feature_scale!r}")
+                or not FLOAT32_TINY <= self.feature_scale <= FLOAT32_MAX):  # (float32 features: inf or 0 past them)
+            raise ValueError(f"feature_scale must be a number in float32's normal range [{FLOAT32_TINY:.3g}, "
+                             f"{FLOAT32_MAX:.3g}], got {self.feature_scale!r}")
         for name, kind in (("arrival_delay", int), ("lookahead", int), ("feature_scale", float)):  # NumPy scalars:
             object.__setattr__(self, name, kind(getattr(self, name)))  # as Python's, for checkpoints' JSON
         if self.features not in FEATURES:

@@ -367,10 +367,12 @@ def test_ed_floors_stay_within_a_vehicle_of_float64_up_to_the_largest_fleet(regi
 
 
 @pytest.mark.parametrize("option, message", [
-    ({"feature_scale": float("nan")}, "feature_scale must be a finite number > 0, got nan"),  # every feature NaN
-    ({"feature_scale": 0}, "feature_scale must be a finite number > 0, got 0"),
-    ({"lookahead": 2.5}, "lookahead must be an integer >= 0, got 2.5"),
-    ({"lookahead": "3"}, "lookahead must be an integer >= 0, got '3'"),
+    ({"feature_scale": float("nan")}, "feature_scale must be a number in float32's normal range"),  # all NaN
+    ({"feature_scale": 0}, "feature_scale must be a number in float32's normal range [1.18e-38, 3.4e+38], got 0"),
+    ({"feature_scale": 1e300}, "normal range [1.18e-38, 3.4e+38], got 1e+300"),  # every feature inf, then NaN
+    ({"lookahead": 2.5}, "lookahead must be an integer in [0, 16384], got 2.5"),
+    ({"lookahead": "3"}, "lookahead must be an integer in [0, 16384], got '3'"),
+    ({"lookahead": 10**9}, "lookahead must be an integer in [0, 16384], got 1000000000"),  # killed for memory
     ({"arrival_delay": 1.0}, "arrival_delay must be 0 or 1, got 1.0"),
     ({"clip_matching_reward": "no"}, "clip_matching_reward must be True or False, got 'no'"),  # was taken as True
     ({"demand_balance": "false"}, "demand_balance must be True or False, got 'false'"),
