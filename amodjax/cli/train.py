@@ -530,7 +530,8 @@ def train(args: argparse.Namespace, run: Run) -> int:
         for d in dirs:
             d.mkdir(parents=True, exist_ok=True)
     finished = int(run.state.update[0]) == config.updates
-    if args.resume and finished and all((d / "summary.json").exists() for d in dirs):
+    summaries = [d / "summary.json" for d in dirs] + ([args.out / "summary.json"] if len(seeds) > 1 else [])
+    if args.resume and finished and all(f.exists() for f in summaries):  # (a kill between them: evaluate again)
         if writer:
             print(f"{args.out}: the run is finished (update {config.updates} of {config.updates}) and evaluated; "
                   f"nothing to do (to train on, start a new run from it with --init {args.out})")

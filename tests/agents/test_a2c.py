@@ -565,6 +565,20 @@ def test_resuming_other_seeds_than_the_run_holds_says_which_to_give(tmp_path, ca
     assert "holds the run of one seed" in capsys.readouterr().err
 
 
+def test_resuming_a_run_killed_before_its_summary_across_seeds_writes_it(tmp_path, capsys):
+    """A kill between the seeds' summaries and the one across them: --resume said "evaluated; nothing to do"."""
+    run = tmp_path / "two"
+    options = ["--scenario", "grid2x2", "--steps", "4", "--episodes", "8", "--batch", "2", "--updates-per-call", "2",
+               "--seeds", "2", "--eval-episodes", "2", "--val-episodes", "2", "--no-progress", "--out", str(run)]
+    assert train.main(options) == 0
+    across = json.loads((run / "summary.json").read_text())
+    (run / "summary.json").unlink()
+    capsys.readouterr()
+    assert train.main([*options, "--resume"]) == 0
+    assert "running the final evaluation" in capsys.readouterr().out
+    assert json.loads((run / "summary.json").read_text())["reward_gain_vs_ed_pct"] == across["reward_gain_vs_ed_pct"]
+
+
 def test_resuming_a_finished_run_does_nothing_and_a_longer_one_is_pointed_to_init(tmp_path, capsys):
     run = _train(tmp_path, "run")
     summary = (run / "summary.json").read_text()
