@@ -240,7 +240,7 @@ def runtime_line(runtime_s: float, train_s: float, command: str, report_only: bo
     table rests on."""
     took = f"Runtime {runtime_s / 60:.1f} min"
     if reused and not report_only:
-        return (f"{took} on the 2-core CPU machine (`{command} --reuse`, reusing the finished runs of earlier "
+        return (f"{took} on the 2-core CPU machine (`{command} --reuse`, reusing any finished runs of earlier "
                 f"invocations); the training of every run in the table took {train_s / 60:.1f} min (their "
                 "`summary.json` wall_s).")
     if report_only:
