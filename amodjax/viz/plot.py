@@ -53,6 +53,17 @@ def _new_ax(figsize=(6.0, 5.0)) -> Axes:
     return ax
 
 
+def _checked(name: str, values, shape: tuple[int, ...]) -> np.ndarray:
+    """``values`` as float64 of ``shape``, finite and >= 0 (vehicle counts), else ``ValueError`` naming ``name``:
+    a (N,) flow, or counts of another city, would be broadcast or cut to fit and drawn wrong."""
+    a = np.asarray(values, np.float64)
+    if a.shape != shape:
+        raise ValueError(f"{name} must have shape {shape} for this city of {shape[0]} regions, got {a.shape}")
+    if not np.isfinite(a).all() or (a < 0).any():
+        raise ValueError(f"{name} must hold finite vehicle counts >= 0")
+    return a
+
+
 def city_map(
     scenario: Scenario,
     idle: np.ndarray | None = None,
@@ -70,6 +81,9 @@ def city_map(
     ``j -> i`` apart.
     """
     check_one_city(scenario, "city_map")
+    n = scenario.num_regions
+    idle = None if idle is None else _checked("idle", idle, (n,))
+    flow = None if flow is None else _checked("flow", flow, (n, n))
     ax = ax or _new_ax()
     mask = np.asarray(scenario.node_mask, bool)
     xy = region_xy(np.asarray(scenario.coords))
@@ -102,7 +116,8 @@ def city_map(
                 color="tab:red", alpha=0.8, shrinkA=11, shrinkB=11, zorder=4, gid="flow")
             ax.add_patch(arrow)
             mid = (xy[i] + xy[j]) / 2 + 0.1 * np.array([xy[j, 1] - xy[i, 1], xy[i, 0] - xy[j, 0]])
-            ax.text(*mid, f"{int(f[i, j])}", color="tab:red", fontsize=7, ha="center", va="center", zorder=5,
+            label = f"{int(f[i, j])}" if f[i, j].is_integer() else f"{f[i, j]:.2f}"  # (a relaxed flow: 0.4, not 0)
+            ax.text(*mid, label, color="tab:red", fontsize=7, ha="center", va="center", zorder=5,
                     gid="flow_label", bbox=dict(boxstyle="round,pad=0.15", fc="w", ec="none", alpha=0.8))
 
     if labels:

@@ -113,6 +113,21 @@ def test_plots_of_one_city_or_episode_refuse_a_stack_or_batch_naming_what_to_pic
         plot.kpi_panel(batch)
 
 
+def test_city_map_refuses_counts_or_flows_that_do_not_fit_the_city(city):
+    """A (N,) flow was stretched to (N, N) and drawn as arrows; counts of a bigger city were cut to fit."""
+    n = city.num_regions
+    for kwargs, message in [({"flow": np.ones(n)}, rf"flow must have shape \({n}, {n}\)"),
+                            ({"idle": np.arange(n + 2)}, rf"idle must have shape \({n},\) for this city of {n}"),
+                            ({"flow": np.full((n, n), np.inf)}, "flow must hold finite vehicle counts >= 0"),
+                            ({"idle": -np.ones(n)}, "idle must hold finite vehicle counts >= 0")]:
+        with pytest.raises(ValueError, match=message):
+            plot.city_map(city, **kwargs)
+    flow = np.zeros((n, n))
+    flow[0, 1] = 0.4  # a relaxed solver's flow: labelled as it is, not as 0
+    ax = plot.city_map(city, flow=flow)
+    assert [t.get_text() for t in ax.texts if t.get_gid() == "flow_label"] == ["0.40"]
+
+
 def write_log(path, rows):
     fields = ["update", "episodes", "wall_s", "reward", "served_demand", "rebalancing_cost",
               "actor_loss", "critic_loss"]
