@@ -32,6 +32,7 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
+from scipy.stats import rankdata
 from zero_shot import EVAL_EPISODES, EVAL_SEED, RESULTS, evaluate_on, gain, spread
 
 from amodjax.agents import checkpoint
@@ -106,8 +107,11 @@ def on_target(file: Path, target):
 
 
 def rank_correlation(x: np.ndarray, y: np.ndarray) -> float:
-    """Spearman's rho (ranks by argsort: ties broken by order, rare for these float gains)."""
-    rx, ry = np.argsort(np.argsort(x)), np.argsort(np.argsort(y))
+    """Spearman's rho, tied values sharing their mean rank; NaN where either side is constant (every validation
+    score tied: no ranking to correlate)."""
+    rx, ry = rankdata(x), rankdata(y)
+    if np.ptp(rx) == 0 or np.ptp(ry) == 0:
+        return float("nan")
     return float(np.corrcoef(rx, ry)[0, 1])
 
 
@@ -177,8 +181,8 @@ def main() -> None:
         row = {"updates": [s["updates"][i] for s, i in zip(per_seed, picks, strict=True)],
                "target_gain_pct": g.tolist(), "mean": float(g.mean()), "std": float(g.std(ddof=1))}
         if rule in scores:
-            row["rank_correlation"] = rank_correlation(np.concatenate(scores[rule]),
-                                                       np.concatenate([s["target_gain"] for s in per_seed]))
+            rho = rank_correlation(np.concatenate(scores[rule]), np.concatenate([s["target_gain"] for s in per_seed]))
+            row["rank_correlation"] = None if np.isnan(rho) else rho  # (None: tied scores, no ranking)
             row["sets"] = rules[rule]
         if reference is not None:
             row["vs_target_trained_pct"] = float(100 * ((1 + g.mean() / 100) / (1 + reference / 100) - 1))
@@ -209,7 +213,7 @@ def main() -> None:
                      f"{', '.join(f'{x:+.2f}' for x in row['target_gain_pct'])} | "
                      f"{spread(np.array(row['target_gain_pct']))} | "
                      + (f"{row['vs_target_trained_pct']:+.2f}% | " if reference is not None else "")
-                     + (f"{row['rank_correlation']:+.2f} |" if "rank_correlation" in row else "- |"))
+                     + (f"{row['rank_correlation']:+.2f} |" if row.get("rank_correlation") is not None else "- |"))
     a2c, validation = meta["a2c"], meta["validation"]
     lines += ["", f"The run: {summary['episodes']:,} episodes per seed on {trained}, features "
               f"`{meta['env']['features']}`, returns `{a2c['returns']}`, demand spread {a2c['demand_spread']:g}; "

@@ -10,6 +10,7 @@ import sys
 from pathlib import Path
 from types import SimpleNamespace
 
+import numpy as np
 import pytest
 
 EXPERIMENTS = Path(__file__).resolve().parents[1] / "experiments"
@@ -461,3 +462,11 @@ def test_service_area_report_only_refuses_runs_of_another_budget_than_its_table_
                                       "--features", "paper"])
     with pytest.raises(SystemExit, match=r"inner4x4 was trained for 8 episodes, not the 16000 this report would say"):
         main()
+
+
+def test_model_selection_rank_correlation_shares_ranks_of_ties_and_has_none_for_tied_scores(monkeypatch):
+    """Every validation gain 0.0 (a city where no policy moved from ED) showed a rank correlation of +0.80."""
+    rank_correlation = _import_experiment(monkeypatch, "model_selection").rank_correlation
+    assert np.isnan(rank_correlation(np.zeros(6), np.arange(6.0)))
+    assert rank_correlation(np.array([1.0, 2, 3]), np.array([10.0, 20, 30])) == pytest.approx(1.0)
+    assert rank_correlation(np.array([1.0, 1, 2]), np.array([1.0, 2, 3])) == pytest.approx(0.8660254)  # mean ranks
