@@ -100,6 +100,26 @@ def record_trace(tr: Transition) -> dict[str, jax.Array]:
             "action": tr.action, "flow": tr.flow}
 
 
+def check_episode_arguments(policy, key, scenario, what: str, key_shape: tuple) -> None:
+    """``TypeError``/``ValueError`` naming ``what``'s argument that is not what it takes: a policy function, a
+    :class:`Scenario`, and new-style keys (``jax.random.key``) of ``key_shape`` (None: any length)."""
+    if not callable(policy):
+        raise TypeError(f"{what} takes a policy function (key, obs, state, scenario) -> action, got {policy!r}"
+                        " (a registered policy's name goes to amodjax.evaluate)")
+    if not isinstance(scenario, Scenario):
+        raise TypeError(f"{what} takes a Scenario (amodjax.make or amodjax.load_scenario), got {scenario!r}")
+    typed = isinstance(key, jax.Array) and jnp.issubdtype(key.dtype, jax.dtypes.prng_key)
+    raw = isinstance(key, jax.Array) and key.dtype == jnp.uint32 and key.shape[-1:] == (2,)  # jax.random.PRNGKey
+    if not (typed or raw):
+        raise TypeError(f"{what} takes PRNG keys (jax.random.key(seed), or amodjax.episode_keys(seed, n) for "
+                        f"several), got {type(key).__name__} {getattr(key, 'shape', '')}")
+    shape = key.shape if typed else key.shape[:-1]
+    if len(shape) != len(key_shape):
+        raise ValueError(f"{what} takes {'one key' if not key_shape else 'a (B,) array of keys'}, "
+                         f"got keys of shape {shape}" + (" (batch_rollout runs several)" if key_shape == () else
+                                                         " (rollout runs one)"))
+
+
 def rollout(env: AMoDEnv, policy: Policy, key: jax.Array, scenario: Scenario,
             record: Record = record_kpis) -> Any:
     """One episode of ``scenario.steps`` steps; ``record`` of every step, stacked on a leading (T,) axis.
@@ -107,6 +127,7 @@ def rollout(env: AMoDEnv, policy: Policy, key: jax.Array, scenario: Scenario,
     The default records the per-step KPIs (``info`` plus ``fleet``); :func:`record_trace` adds
     the idle vehicles, the action and the flow at each decision point.
     """
+    check_episode_arguments(policy, key, scenario, "rollout", key_shape=())
     check_one_city(scenario, "rollout")
     reset_key, step_keys = split_episode_key(key, scenario.steps)
     obs, state = env.reset(reset_key, scenario)
@@ -127,7 +148,11 @@ def batch_rollout(env: AMoDEnv, policy: Policy, keys: jax.Array, scenario: Scena
                   record: Record = record_kpis) -> Any:
     """:func:`rollout` vmapped over ``keys`` (B,); recorded arrays (B, T, ...).  A stacked ``scenario``
     (:func:`~amodjax.core.scenario.stack`, B cities) gives each episode its own city."""
+    check_episode_arguments(policy, keys, scenario, "batch_rollout", key_shape=(None,))
     per_episode = 0 if is_stacked(scenario) else None
+    if per_episode == 0 and keys.shape[0] != scenario.initial_idle.shape[0]:
+        raise ValueError(f"batch_rollout: a stacked scenario of {scenario.initial_idle.shape[0]} cities takes one key "
+                         f"per city, got {keys.shape[0]} keys")
     return jax.vmap(lambda k, sc: rollout(env, policy, k, sc, record), in_axes=(0, per_episode))(keys, scenario)
 
 

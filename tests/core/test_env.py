@@ -399,3 +399,24 @@ def test_seeds_past_32_bits_give_their_own_episodes_and_smaller_ones_keep_theirs
     for bad in (-1, 2**63, 1.5, True):
         with pytest.raises(ValueError, match=r"seed must be an integer in \[0, 2\*\*63\)"):
             seed_key(bad)
+
+
+def test_rollout_names_an_argument_it_does_not_take():
+    """A policy name, a city name, an int seed or keys of the wrong rank gave errors from deep inside JAX."""
+    from amodjax.core.episode import batch_rollout, episode_keys, rollout
+    from amodjax.policies import equal_distribution
+
+    env, scenario, key = E.AMoDEnv(), grid_city(2, 2, steps=3), jax.random.key(0)
+    for call, error, message in [
+        (lambda: rollout(env, "ed", key, scenario), TypeError, "rollout takes a policy function"),
+        (lambda: rollout(env, equal_distribution, key, "grid2x2"), TypeError, "rollout takes a Scenario"),
+        (lambda: rollout(env, equal_distribution, 0, scenario), TypeError, r"rollout takes PRNG keys \(jax.random"),
+        (lambda: rollout(env, equal_distribution, episode_keys(0, 2), scenario), ValueError,
+         r"rollout takes one key, got keys of shape \(2,\) \(batch_rollout runs several\)"),
+        (lambda: batch_rollout(env, equal_distribution, key, scenario), ValueError,
+         r"batch_rollout takes a \(B,\) array of keys, got keys of shape \(\)")]:
+        with pytest.raises(error, match=message):
+            call()
+    # the old-style raw keys still run, as the same episode as the new-style key of the seed
+    chex.assert_trees_all_equal(rollout(env, equal_distribution, jax.random.PRNGKey(0), scenario),
+                                rollout(env, equal_distribution, key, scenario))
