@@ -157,6 +157,8 @@ def main():
                      if getattr(args, k) != parser.get_default(k)]
     if args.n is None and contract_only:  # the full sweep would start and ignore them
         parser.error(f"{', '.join(contract_only)} configure one measurement: give --n too")
+    if args.n is not None and args.quick:
+        parser.error("--quick sizes the sweep and --n measures one configuration: give one")
     if args.n is not None and args.n < 2:
         parser.error(f"--n must be >= 2 (one region has nothing to rebalance), got {args.n}")
     if args.json:

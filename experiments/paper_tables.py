@@ -162,6 +162,8 @@ def main() -> None:
     p.add_argument("--runs", type=Path, default=ROOT / "runs" / "paper", help="where the checkpoints go")
     p.add_argument("--report-only", action="store_true", help="no training or evaluation: rebuild the summary")
     args = p.parse_args()
+    if len(set(args.cities)) < len(args.cities):
+        p.error(f"--cities names a city twice: {' '.join(args.cities)}")
     for city in args.cities:  # an unknown city fails now, not after the others have trained
         try:
             load_scenario(city, data_dir=args.data_dir)

@@ -20,6 +20,7 @@ BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
     (["--n", "4", "--backend", "bogus"], "argument --backend: invalid choice: 'bogus'"),
     (["--batch", "4", "--json", "x.json"], "--batch, --json configure one measurement: give --n too"),
     (["--n", "4", "--json", "/"], "--json / is a directory, not a file"),
+    (["--n", "4", "--quick"], "--quick sizes the sweep and --n measures one configuration: give one"),
 ])
 def test_bench_rebalancing_refuses_bad_options_before_measuring(args, message, monkeypatch, capsys):
     monkeypatch.syspath_prepend(str(BENCHMARKS))

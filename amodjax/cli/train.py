@@ -479,7 +479,7 @@ def resume(run: Run) -> Run:
             longer = all(k.split(":")[0] in ("a2c.episodes", "a2c.updates") for k in diff)
             raise ValueError(f"--resume with a different configuration than {d / checkpoint.LAST} "
                              f"(checkpoint vs now): {'; '.join(diff)}"
-                             + (f" (to train it longer, start a new run from it: --init "
+                             + (f" (to train it for another number of episodes, start a new run from it: --init "
                                 f"{d.parent if len(run.dirs) > 1 else d})" if longer else ""))
     try:
         states = [checkpoint.load(d / checkpoint.LAST, _seed_slice(run.state, i))[0] for i, d in enumerate(run.dirs)]

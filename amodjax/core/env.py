@@ -72,8 +72,9 @@ class EnvConfig:
             raise ValueError(f"matching_objective must be one of {MATCHING_OBJECTIVES}, "
                              f"got {self.matching_objective!r}")
         for name in ("clip_matching_reward", "demand_balance"):  # "no" or "false" would count as true
-            if not isinstance(getattr(self, name), bool):
+            if not isinstance(getattr(self, name), bool | np.bool_):
                 raise ValueError(f"{name} must be True or False, got {getattr(self, name)!r}")
+            object.__setattr__(self, name, bool(getattr(self, name)))
         if isinstance(self.arrival_delay, bool) or not isinstance(self.arrival_delay, numbers.Integral) \
                 or self.arrival_delay not in (0, 1):
             raise ValueError(f"arrival_delay must be 0 or 1, got {self.arrival_delay!r}")

@@ -262,7 +262,8 @@ def make_scenario(
         if (arr > MAX_TIME_STEPS).any():
             where = tuple(int(x) for x in np.argwhere(arr > MAX_TIME_STEPS)[0])
             axes = "(t, i, j)" if arr.ndim == 3 else "(i, j)"
-            raise ScenarioError(f"{source}: {name} of {arr[where]:,.0f} steps at {axes} = {where} is longer than "
+            steps = f"{arr[where]:,.0f}" if arr[where] < 1e15 else f"{arr[where]:.3g}"
+            raise ScenarioError(f"{source}: {name} of {steps} steps at {axes} = {where} is longer than "
                                 f"{MAX_TIME_STEPS:,} steps, the most the vehicle queues "
                                 "hold (are the times in minutes, and the step as long as meant?)")
     short = (rate > 0) & (trip_time < 1)

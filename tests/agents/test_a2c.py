@@ -591,8 +591,8 @@ def test_resuming_a_finished_run_does_nothing_and_a_longer_one_is_pointed_to_ini
     assert train.main(["--scenario", "grid2x2", "--steps", "4", "--episodes", "16", "--batch", "2",
                        "--updates-per-call", "2", "--seed", "5", "--eval-episodes", "2", "--val-episodes", "2",
                        "--no-progress", "--out", str(run), "--resume"]) == 2
-    assert f"a2c.episodes: 8 vs 16 (to train it longer, start a new run from it: --init {run})" \
-        in capsys.readouterr().err
+    assert (f"a2c.episodes: 8 vs 16 (to train it for another number of episodes, start a new run from it: "
+            f"--init {run})") in capsys.readouterr().err
     (run / "summary.json").unlink()  # as a Ctrl-C in the final evaluation leaves it: --resume runs that alone
     assert train.main(["--scenario", "grid2x2", "--steps", "4", "--episodes", "8", "--batch", "2",
                        "--updates-per-call", "2", "--seed", "5", "--eval-episodes", "2", "--val-episodes", "2",
