@@ -10,6 +10,7 @@ Shapes: ``N`` regions, ``T`` episode steps.
 from __future__ import annotations
 
 import csv
+import numbers
 from collections.abc import Mapping, Sequence
 from functools import partial
 from pathlib import Path
@@ -207,6 +208,8 @@ def read_log(log: str | Path | Sequence[Mapping]) -> dict[str, np.ndarray]:
 
 def smooth(values: np.ndarray, window: int) -> np.ndarray:
     """Trailing moving average (T,) -> (T,); the first points average what there is."""
+    if isinstance(window, bool) or not isinstance(window, numbers.Integral) or window < 1:
+        raise ValueError(f"window must be an integer >= 1 (updates), got {window!r}")
     values = np.asarray(values, np.float64)
     c = np.concatenate([[0.0], np.cumsum(values)])
     idx = np.arange(1, len(values) + 1)
@@ -253,6 +256,8 @@ def learning_curves(
 def _mean_std(result: Mapping, metric: str) -> tuple[float, float]:
     if metric in result:
         return float(result[metric]["mean"]), float(result[metric]["std"])
+    if metric not in result.get("per_episode", {}):
+        raise ValueError(f"no {metric!r} in these results (they hold {sorted(result.get('per_episode', result))})")
     values = np.asarray(result["per_episode"][metric])  # an evaluate_policy result
     return float(values.mean()), float(values.std())
 
@@ -263,8 +268,15 @@ def comparison_bars(
     """One bar per policy: mean of ``metric`` with a std error bar.
 
     ``results`` maps a name to a summary (``{metric: {"mean", "std"}}``, e.g. evaluate.py's
-    JSON or :func:`amodjax.eval.evaluation.summarize`) or to an ``evaluate_policy`` result.
+    JSON of one run or :func:`amodjax.eval.evaluation.summarize`) or to an ``evaluate_policy`` result; or it is
+    evaluate.py's JSON of a sweep (``{"results": [...]}``: one bar per policy, per city where there are several).
     """
+    if isinstance(results.get("results"), list):  # evaluate.py's JSON of a sweep
+        rows = results["results"]
+        several = len({r["scenario"] for r in rows}) > 1
+        results = {f"{r['policy']} on {r['scenario']}" if several else r["policy"]: r for r in rows}
+    if not results:
+        raise ValueError("comparison_bars needs the results of at least one policy")
     ax = ax or _new_ax((1.2 + 1.0 * len(results), 3.5))
     names = list(results)
     stats = np.array([_mean_std(results[n], metric) for n in names]).reshape(-1, 2)

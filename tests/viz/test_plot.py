@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import json
 
 import jax
 import matplotlib
@@ -169,3 +170,24 @@ def test_comparison_bars_one_bar_per_policy(tmp_path):
     assert len(bars) == 3
     np.testing.assert_allclose([b.get_height() for b in bars], [900, 700, 1000])
     assert [t.get_text() for t in ax.get_xticklabels()] == list(results)
+
+
+def test_comparison_bars_take_evaluate_py_sweep_json_and_name_a_missing_metric(tmp_path):
+    """Its docstring promised evaluate.py's JSON, which a sweep writes as {"results": [...]}: that raised TypeError."""
+    from amodjax.cli import evaluate
+
+    out = tmp_path / "sweep.json"
+    assert evaluate.main(["--scenario", "grid2x2", "--steps", "3", "--policy", "ed", "none", "--episodes", "2",
+                          "--batch", "2", "--out", str(out)]) == 0
+    sweep = json.loads(out.read_text())
+    ax = plot.comparison_bars(sweep, "served_demand")
+    assert [t.get_text() for t in ax.get_xticklabels()] == ["ed", "none"]
+    (bars,) = [c for c in ax.containers if isinstance(c, BarContainer)]
+    np.testing.assert_allclose([b.get_height() for b in bars],
+                               [r["served_demand"]["mean"] for r in sweep["results"]])
+    with pytest.raises(ValueError, match="no 'profit' in these results"):
+        plot.comparison_bars({"ed": {"per_episode": {"reward": np.ones(2)}}}, "profit")
+    with pytest.raises(ValueError, match="needs the results of at least one policy"):
+        plot.comparison_bars({})
+    with pytest.raises(ValueError, match="window must be an integer >= 1"):
+        plot.smooth(np.arange(5.0), 0)
