@@ -425,7 +425,8 @@ def prepare(args: argparse.Namespace) -> Run:
     dirs = [out] if len(seeds) == 1 else [out / f"seed_{s}" for s in seeds]
     inits = None if args.init is None else init_checkpoints(args.init, seeds)
     base_meta = {"a2c": config.to_dict(), "env": env.config.to_dict(), "scenario": scenario_meta(args),
-                 "num_regions": scenario.num_regions, "init": None if args.init is None else str(args.init),
+                 "num_regions": scenario.num_regions,
+                 "init": None if args.init is None else str(Path(args.init).resolve()),
                  "validation": {"every": val_every, "episodes": args.val_episodes, "seed": args.val_seed,
                                 # only when set: runs from before the option resume unchanged
                                 **({"demand_spread": args.val_demand_spread} if args.val_demand_spread else {}),
@@ -474,6 +475,8 @@ def resume(run: Run) -> Run:
         raise ValueError(f"cannot resume: {e}") from None
     for s, d, meta in zip(run.seeds, run.dirs, saved, strict=True):
         keep = {k: meta.get(k) for k in (*run.base_meta, "seed")}
+        if keep.get("init") is not None:  # one file however it was spelt (runs from before recorded it as given)
+            keep["init"] = str(Path(keep["init"]).resolve())
         diff = differences(keep, {**run.base_meta, "seed": s})
         if diff:
             longer = all(k.split(":")[0] in ("a2c.episodes", "a2c.updates") for k in diff)

@@ -104,3 +104,13 @@ def test_an_mlp_started_on_a_city_of_another_size_is_told_why_it_does_not_fit(tm
     err = capsys.readouterr().err
     assert rc == 2 and "its parameters do not fit this network" in err
     assert "an mlp's weights are sized to its city (this checkpoint's has 4 regions); only a gcn's fit any city" in err
+
+
+def test_resume_takes_the_start_however_its_path_is_spelt(source, tmp_path, monkeypatch, capsys):
+    """--init /abs/run then --resume --init ../run (the same directory) was refused as another start."""
+    run = tmp_path / "ft"
+    common = ["--scenario", "grid2x2", *BASE, "--seeds", "2", "--out", str(run)]
+    assert train.main([*common, "--init", str(source), "--max-updates", "2"]) == 0
+    monkeypatch.chdir(source.parent)
+    assert train.main([*common, "--init", source.name, "--resume"]) == 0
+    assert "resuming from update 2" in capsys.readouterr().out
