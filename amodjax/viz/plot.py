@@ -147,6 +147,10 @@ def episode_trace(env: AMoDEnv, policy: Policy, key: jax.Array, scenario: Scenar
     ``idle`` (T, N) idle vehicles, ``in_transit`` (T,) vehicles on the road, ``action`` (T, N)
     and the rebalancing ``flow`` (T, N, N) of the step.
     """
+    try:
+        hash(policy)
+    except TypeError:  # a policy that cannot be a static argument (an unfrozen dataclass): compiled for this call
+        return jax.tree.map(np.asarray, jax.jit(lambda k, sc: rollout(env, policy, k, sc, record_trace))(key, scenario))
     return jax.tree.map(np.asarray, _trace(env, policy, key, scenario))
 
 
@@ -161,10 +165,18 @@ def kpi_panel(infos: Mapping[str, np.ndarray], ax: Axes | None = None, *, title:
     ``infos`` is a ``rollout`` info dict or an :func:`episode_trace`; with ``idle`` ((T,) or
     (T, N)) and ``in_transit`` (T,) the fleet state is drawn dashed on a right-hand axis.
     """
+    if missing := [k for k in ("served_demand", "requests", "rebalancing_vehicles") if k not in infos]:
+        raise ValueError(f"kpi_panel needs {', '.join(missing)} (a rollout's info or an episode_trace)")
     served = np.asarray(infos["served_demand"])
     if served.ndim != 1:
         raise ValueError(f"kpi_panel draws one episode, whose KPIs are (T,); got {served.shape}: pick one "
                          "(infos[k][i]) or average them first")
+    if uneven := [k for k in ("requests", "rebalancing_vehicles", "in_transit") if k in infos
+                  and np.shape(infos[k]) != served.shape]:
+        raise ValueError(f"kpi_panel: {uneven[0]} has shape {np.shape(infos[uneven[0]])}, served_demand {served.shape}")
+    if "idle" in infos and np.shape(infos["idle"])[:1] != served.shape:
+        raise ValueError(f"kpi_panel: idle has shape {np.shape(infos['idle'])}, not ({len(served)},) or "
+                         f"({len(served)}, N)")
     ax = ax or _new_ax((7.0, 3.5))
     steps = np.arange(len(served))
     ax.plot(steps, served, "o-", label="served", color="tab:green")

@@ -191,3 +191,22 @@ def test_comparison_bars_take_evaluate_py_sweep_json_and_name_a_missing_metric(t
         plot.comparison_bars({})
     with pytest.raises(ValueError, match="window must be an integer >= 1"):
         plot.smooth(np.arange(5.0), 0)
+
+
+def test_kpi_panel_names_what_it_lacks_and_episode_trace_takes_an_unhashable_policy(trace):
+    with pytest.raises(ValueError, match="kpi_panel needs requests"):
+        plot.kpi_panel({"served_demand": trace["served_demand"], "rebalancing_vehicles": trace["served_demand"]})
+    with pytest.raises(ValueError, match=r"kpi_panel: requests has shape \(3,\)"):
+        plot.kpi_panel({**trace, "requests": trace["requests"][:3]})
+
+    class Policy:  # not hashable (__eq__ without __hash__), as an unfrozen dataclass
+        def __eq__(self, other):
+            return self is other
+
+        def __call__(self, key, obs, state, scenario):
+            return equal_distribution(key, obs, state, scenario)
+
+    city = grid_city(2, 2, steps=4)
+    got = plot.episode_trace(AMoDEnv(), Policy(), jax.random.key(0), city)
+    want = plot.episode_trace(AMoDEnv(), equal_distribution, jax.random.key(0), city)
+    np.testing.assert_array_equal(got["reward"], want["reward"])
