@@ -65,6 +65,9 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="seed of the demand draws (episode i uses fold_in(seed, i))")
     p.add_argument("--devices", type=int, default=None,
                    help="shard each batch over this many JAX devices (default: all that JAX sees)")
+    p.add_argument("--no-progress", dest="progress", action="store_false",
+                   help="as train.py's, for scripts that pass both the same options: evaluate.py draws no progress "
+                        "bar (it prints one line per evaluation)")
     p.add_argument("--out", type=Path, help="write the results as JSON here")
     p.add_argument("--table", type=Path, help="write the markdown table here")
     p.add_argument("--csv", type=Path, help="write one CSV row per (scenario, policy) here")

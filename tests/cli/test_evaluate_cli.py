@@ -39,7 +39,7 @@ def test_results_do_not_depend_on_the_batch_size(tmp_path):
 
 
 def test_no_rebalancing_costs_nothing(tmp_path):
-    r = _run(tmp_path, "--policy", "none", "--episodes", "3", "--batch", "3")
+    r = _run(tmp_path, "--policy", "none", "--episodes", "3", "--batch", "3", "--no-progress")  # (as train.py's)
     assert r["rebalancing_cost"]["mean"] == 0.0
 
 
