@@ -209,12 +209,16 @@ def kpi_panel(infos: Mapping[str, np.ndarray], ax: Axes | None = None, *, title:
 def read_log(log: str | Path | Sequence[Mapping]) -> dict[str, np.ndarray]:
     """Columns of a ``train.py`` ``log.csv`` (a path, or rows as dicts) as float arrays."""
     if isinstance(log, str | Path):
+        if Path(log).is_dir():  # a run directory: its log
+            log = Path(log) / "log.csv"
         with open(log, newline="") as f:
             rows = list(csv.DictReader(f))
     else:
         rows = list(log)
     if not rows:
         raise ValueError("the training log has no rows")
+    if missing := [k for k in ("episodes", "reward") if k not in rows[0]]:
+        raise ValueError(f"not a train.py log.csv: no {', '.join(missing)} column (it has {', '.join(rows[0])})")
     return {k: np.array([float(r[k]) for r in rows]) for k in rows[0]}
 
 

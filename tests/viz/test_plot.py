@@ -158,6 +158,13 @@ def test_learning_curves_accepts_rows_and_rejects_unknown_x():
     np.testing.assert_allclose(ax.get_lines()[1].get_ydata(), [1.0, 2.0])
     with pytest.raises(ValueError, match="x must be"):
         plot.learning_curves(rows, x="updates")
+    with pytest.raises(ValueError, match="not a train.py log.csv: no episodes, reward column"):
+        plot.learning_curves([{"seed": 0}])
+
+
+def test_learning_curves_read_a_run_directory_as_its_log(tmp_path):
+    write_log(tmp_path / "log.csv", 5)  # was an IsADirectoryError
+    assert len(plot.learning_curves(tmp_path).get_lines()[0].get_xdata()) == 5
 
 
 def test_comparison_bars_one_bar_per_policy(tmp_path):
