@@ -212,14 +212,16 @@ def command_options(args, defaults: dict) -> str:
     return options
 
 
-def results_name(pairs, returns: str = "episode", demand_spread: float = 0.0, val_spread: float = 0.0) -> str:
+def results_name(pairs, returns: str = "episode", demand_spread: float = 0.0, val_spread: float = 0.0,
+                 features=FEATURES) -> str:
     """``zero_shot`` for the default pairs, else ``zero_shot_<a>-<b>[__<c>-<d>...]`` (pairs in the given order);
-    ``_returns_<returns>`` appended when the returns are not standardised per episode, as the reference's, and
+    ``_returns_<returns>`` appended when the returns are not standardised per episode, as the reference's,
     ``_demand_spread_<s>`` when the transferred policies trained on reweighted demand (``_val_spread_<v>``: and
-    validated on it)."""
+    validated on it), and ``_scale_free`` for the scale-free features alone, so that they never replace a table of
+    the paper's features (a table of both, or of the paper's alone, has no suffix)."""
     name = "zero_shot" if list(pairs) == PAIRS else "zero_shot_" + "__".join(f"{a}-{b}" for a, b in pairs)
     name = name if returns == DEFAULTS["returns"] else f"{name}_returns_{returns}"
-    return name + spread_tag(demand_spread, val_spread)
+    return name + spread_tag(demand_spread, val_spread) + ("_scale_free" if list(features) == ["scale_free"] else "")
 
 
 def spread_text(demand_spread: float, val_spread: float = 0.0) -> str:
@@ -359,7 +361,7 @@ def main() -> None:
         *profile_lines(profiles), "", runtime_line(runtime, train_s, command, args.report_only, args.reuse), ""])
     print("\n" + table)
     RESULTS.mkdir(parents=True, exist_ok=True)
-    name = results_name(pairs, args.returns, *transfer)
+    name = results_name(pairs, args.returns, *transfer, features=args.features)
     (RESULTS / f"{name}.md").write_text(table)
     (RESULTS / f"{name}.json").write_text(json.dumps({"seeds": args.seeds, "episodes": args.episodes,
                                                       "returns": args.returns, "demand_spread": args.demand_spread,

@@ -181,6 +181,10 @@ def test_zero_shot_names_its_results_and_refuses_a_repeated_pair(monkeypatch):
     assert (zero_shot.results_name([("nyc_brooklyn", "chicago")], "ed", 1.5)
             == "zero_shot_nyc_brooklyn-chicago_returns_ed_demand_spread_1.5")
     assert zero_shot.results_name(zero_shot.PAIRS, "episode", 0.0) == "zero_shot"
+    pair = [("washington_dc", "shenzhen_downtown_east")]  # the scale-free features alone never replace the paper's
+    assert (zero_shot.results_name(pair, "ed", features=["scale_free"])
+            == "zero_shot_washington_dc-shenzhen_downtown_east_returns_ed_scale_free")
+    assert zero_shot.results_name(pair, "ed", features=["paper"]) == zero_shot.results_name(pair, "ed")
     assert (zero_shot.results_name([("nyc_brooklyn", "chicago")], "ed", 1.0, 1.0)
             == "zero_shot_nyc_brooklyn-chicago_returns_ed_demand_spread_1_val_spread_1")
     from amodjax.agents.a2c import RETURNS
