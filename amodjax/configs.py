@@ -1,8 +1,20 @@
-"""Comparing configurations: the fields of two nested JSON-like dicts that differ, named for an error message."""
+"""Configurations: the fields of two nested JSON-like dicts that differ, named for an error message; what an
+integer option or a seed may be."""
 
 from __future__ import annotations
 
 import json
+import numbers
+
+
+def is_integer(value) -> bool:
+    """An ``int`` or NumPy integer, not a ``bool`` (``True`` would pass as 1)."""
+    return isinstance(value, numbers.Integral) and not isinstance(value, bool)
+
+
+def is_seed(value) -> bool:
+    """An integer in [0, 2**63): what :func:`amodjax.core.episode.seed_key` and NumPy's seeding take."""
+    return is_integer(value) and 0 <= value < 2**63
 
 
 def flatten(d: dict, prefix: str = "") -> dict:

@@ -15,7 +15,6 @@ new generator in :mod:`amodjax.cities.synthetic` plus its name pattern here.
 
 from __future__ import annotations
 
-import numbers
 import os
 import re
 from pathlib import Path
@@ -23,6 +22,7 @@ from pathlib import Path
 from amodjax.cities.field import field_city
 from amodjax.cities.presets import PRESETS, preset
 from amodjax.cities.synthetic import grid_city, star_to_complete
+from amodjax.configs import is_seed
 from amodjax.core.scenario import Scenario, ScenarioError, select_regions
 
 GRID = re.compile(r"^grid(\d+)x(\d+)$")
@@ -106,7 +106,7 @@ def load_scenario(
         name = os.fspath(name)
     if not isinstance(name, str) or not name.strip():
         raise ScenarioError(f"a scenario is a name or a path to a JSON file, got {name!r}")
-    if isinstance(city_seed, bool) or not isinstance(city_seed, numbers.Integral) or not 0 <= city_seed < 2**63:
+    if not is_seed(city_seed):
         raise ScenarioError(f"city_seed must be an integer in [0, 2**63), got {city_seed!r}")
     if (m := SUBCITY.match(name)) and not Path(name).exists():
         regions, knn = parse_subcity(m["spec"], name)

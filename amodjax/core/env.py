@@ -37,7 +37,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from amodjax.configs import differences
+from amodjax.configs import differences, is_integer
 from amodjax.core.actions import desired_counts, is_valid_action
 from amodjax.core.demand import requests_at
 from amodjax.core.matching import match
@@ -75,11 +75,9 @@ class EnvConfig:
             if not isinstance(getattr(self, name), bool | np.bool_):
                 raise ValueError(f"{name} must be True or False, got {getattr(self, name)!r}")
             object.__setattr__(self, name, bool(getattr(self, name)))
-        if isinstance(self.arrival_delay, bool) or not isinstance(self.arrival_delay, numbers.Integral) \
-                or self.arrival_delay not in (0, 1):
+        if not is_integer(self.arrival_delay) or self.arrival_delay not in (0, 1):
             raise ValueError(f"arrival_delay must be 0 or 1, got {self.arrival_delay!r}")
-        if (isinstance(self.lookahead, bool) or not isinstance(self.lookahead, numbers.Integral)
-                or not 0 <= self.lookahead <= MAX_TIME_STEPS):  # (N, 1 + 2L) features: past a city's times, zeros
+        if not is_integer(self.lookahead) or not 0 <= self.lookahead <= MAX_TIME_STEPS:  # (N, 1 + 2L) features
             raise ValueError(f"lookahead must be an integer in [0, {MAX_TIME_STEPS}], got {self.lookahead!r}")
         if (isinstance(self.feature_scale, bool) or not isinstance(self.feature_scale, numbers.Real)
                 or not FLOAT32_TINY <= self.feature_scale <= FLOAT32_MAX):  # (float32 features: inf or 0 past them)

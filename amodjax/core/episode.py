@@ -13,7 +13,6 @@ of the batch size).  An episode key splits into the demand (reset) key and one k
 
 from __future__ import annotations
 
-import numbers
 from collections.abc import Callable
 from typing import Any, Literal, get_args
 
@@ -21,6 +20,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
+from amodjax.configs import is_seed
 from amodjax.core.env import AMoDEnv, EnvState
 from amodjax.core.scenario import Scenario, check_one_city, is_stacked
 from amodjax.core.sums import ordered_sum
@@ -34,7 +34,7 @@ ACTION_MODES: tuple[str, ...] = get_args(ActionMode)
 def seed_key(seed: int) -> jax.Array:
     """``jax.random.key(seed)`` for any seed in [0, 2**63).  JAX's default keys keep only the low 32 bits of a
     seed (``key(2**32)`` is ``key(0)``), so the high half is folded in; a seed below 2**32 keeps its key."""
-    if isinstance(seed, bool) or not isinstance(seed, numbers.Integral) or not 0 <= seed < 2**63:
+    if not is_seed(seed):
         raise ValueError(f"seed must be an integer in [0, 2**63), got {seed!r}")
     return fold_high_bits(jax.random.key(int(seed) % 2**32), seed)
 

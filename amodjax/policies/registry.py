@@ -14,7 +14,6 @@ Each policy module registers itself; :mod:`amodjax.policies` imports the built-i
 
 from __future__ import annotations
 
-import numbers
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -22,6 +21,7 @@ from dataclasses import dataclass
 import jax
 import numpy as np
 
+from amodjax.configs import is_seed
 from amodjax.core.env import AMoDEnv
 from amodjax.core.episode import ACTION_MODES, ActionMode, Policy, episode_keys
 from amodjax.core.scenario import Scenario, check_one_city
@@ -121,7 +121,7 @@ def evaluate(name: str, context: PolicyContext, episodes: int, batch: int, seed:
     base, arg = split_name(check_name(name))
     if context.action not in ACTION_MODES:
         raise ValueError(f"action must be one of {list(ACTION_MODES)}, got {context.action!r}")
-    if isinstance(seed, bool) or not isinstance(seed, numbers.Integral) or not 0 <= seed < 2**63:
+    if not is_seed(seed):
         raise ValueError(f"seed must be an integer in [0, 2**63), got {seed!r}")
     check_one_city(context.scenario, "evaluate")  # a stacked one would average its cities' episodes
     if base in POLICIES:

@@ -10,7 +10,6 @@ Shapes: ``N`` regions, ``T`` episode steps.
 from __future__ import annotations
 
 import csv
-import numbers
 from collections.abc import Mapping, Sequence
 from functools import partial
 from pathlib import Path
@@ -22,6 +21,7 @@ from matplotlib.axes import Axes
 from matplotlib.collections import LineCollection
 from matplotlib.patches import FancyArrowPatch
 
+from amodjax.configs import is_integer
 from amodjax.core.env import AMoDEnv
 from amodjax.core.episode import Policy, record_trace, rollout
 from amodjax.core.scenario import Scenario, check_one_city
@@ -224,7 +224,7 @@ def read_log(log: str | Path | Sequence[Mapping]) -> dict[str, np.ndarray]:
 
 def smooth(values: np.ndarray, window: int) -> np.ndarray:
     """Trailing moving average (T,) -> (T,); the first points average what there is."""
-    if isinstance(window, bool) or not isinstance(window, numbers.Integral) or window < 1:
+    if not is_integer(window) or window < 1:
         raise ValueError(f"window must be an integer >= 1 (updates), got {window!r}")
     values = np.asarray(values, np.float64)
     c = np.concatenate([[0.0], np.cumsum(values)])
