@@ -164,7 +164,7 @@ def main() -> None:
     args = p.parse_args()
     if len(set(args.cities)) < len(args.cities):
         p.error(f"--cities names a city twice: {' '.join(args.cities)}")
-    for city in args.cities:  # an unknown city fails now, not after the others have trained
+    for city in [] if args.report_only else args.cities:  # an unknown city fails now, not after others trained
         try:
             load_scenario(city, data_dir=args.data_dir)
         except ScenarioError as e:

@@ -376,7 +376,7 @@ def test_report_only_without_the_runs_stops_before_any_evaluation(script, run, t
     ("decision_time", ["--mpc-time-limit", "nan"], "must be a finite number > 0, got nan"),  # meant no limit
     ("model_selection", ["--run", "/nonexistent", "--target", "rome"], "--run /nonexistent is not a directory"),
     ("cql_study", ["--scenario", "atlantis"], "--scenario: unknown scenario 'atlantis'"),
-    ("paper_tables", ["--cities", "nyc4x4", "nowhere"], "--cities: unknown scenario 'nowhere'"),
+    ("paper_tables", ["--cities", "grid2x2", "nowhere"], "--cities: unknown scenario 'nowhere'"),
     ("paper_tables", ["--cities", "nyc4x4", "nyc4x4"], "--cities names a city twice: nyc4x4 nyc4x4"),
     ("cql_study", ["--scenario", "x/city.json"], "--scenario x/city.json: the results are named by the city"),
     ("cql_study", ["--seeds", "1"], "--seeds: must be >= 2"),  # printed "± nan"
