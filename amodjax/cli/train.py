@@ -27,8 +27,9 @@ validation demand seeds (disjoint from training and from the final evaluation), 
 ``checkpoint_best`` is the best validated policy, and ``checkpoint:RUN_DIR`` loads it.
 ``--val-demand-spread S`` adds each city with its demand reweighted (fixed factors per validation
 episode, :func:`amodjax.core.augment.reweight_demand`) to the validation sets the gain is averaged over,
-``--val-scenario C ...`` cities that are not trained on; ``--keep-validated`` keeps every validated
-policy (``validated/checkpoint_<update>.msgpack``), to compare selection rules afterwards.
+``--val-scenario C ...`` cities that are not trained on (``--val-select held-out``: the best checkpoint is
+the best on those cities alone, for a policy meant to run on cities it never saw); ``--keep-validated`` keeps
+every validated policy (``validated/checkpoint_<update>.msgpack``), to compare selection rules afterwards.
 ``--resume`` continues an interrupted run from its last checkpoint exactly as if it had not
 been interrupted (log, validations and best checkpoint included).  Ctrl-C stops a run at its next
 checkpoint and names its update (a second Ctrl-C stops it at once; :mod:`amodjax.cli.interrupt`).
@@ -76,6 +77,7 @@ LOG_FIELDS = ["update", "episodes", "wall_s", "reward", "served_demand", "rebala
               "critic_loss", "actor_grad_norm", "critic_grad_norm", "conc_min", "conc_max", "conc_sum", "entropy",
               "adv_std", "adv_absmax", "log_prob_min", "sanitised_share"]
 VAL_FIELDS = ["update", "episodes", "reward", "ed_reward", "gain_vs_ed_pct"]
+VAL_SELECT = ("all", "held-out")  # --val-select: the validation sets that score a checkpoint
 VALIDATIONS_PER_RUN = 20  # default --val-every: about this many validations over a run
 
 
@@ -157,6 +159,11 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="also validate on these cities, never trained on (presets, files or synthetic names, any "
                         "size), and pick the best checkpoint by the mean gain vs ED over every validation set: "
                         "model selection for a policy meant to transfer, without the city it will be used on")
+    v.add_argument("--val-select", choices=VAL_SELECT, default="all",
+                   help="which validation sets pick checkpoint_best: all of them (default; the mean gain vs ED over "
+                        "every set), or held-out: the --val-scenario cities alone, so that the policy kept is the one "
+                        "that does best on cities it does not train on (validation.csv's gain_vs_ed_pct is the score "
+                        "chosen by; each set's gain has its own column)")
     e = p.add_argument_group("final evaluation")
     e.add_argument("--eval-episodes", type=int, default=50)
     e.add_argument("--eval-seed", type=seed_arg, default=1_000_000, help="demand seeds not used in training")
@@ -419,6 +426,8 @@ def prepare(args: argparse.Namespace) -> Run:
                          f"{sorted(trained_on) or args.val_scenario}")
     if args.val_scenario and config.network != "gcn":
         raise ValueError(f"--val-scenario needs --network gcn (an {config.network} is sized to the cities trained on)")
+    if args.val_select == "held-out" and not args.val_scenario:
+        raise ValueError("--val-select held-out needs --val-scenario (the held-out cities that pick the checkpoint)")
     held_out = [(name, scenario_from_args(args, name)) for name in args.val_scenario]
     env = AMoDEnv(env_config_from_args(args))
     out: Path = args.out
@@ -430,7 +439,8 @@ def prepare(args: argparse.Namespace) -> Run:
                  "validation": {"every": val_every, "episodes": args.val_episodes, "seed": args.val_seed,
                                 # only when set: runs from before the option resume unchanged
                                 **({"demand_spread": args.val_demand_spread} if args.val_demand_spread else {}),
-                                **({"scenarios": list(args.val_scenario)} if args.val_scenario else {})}}
+                                **({"scenarios": list(args.val_scenario)} if args.val_scenario else {}),
+                                **({"select": args.val_select} if args.val_select != "all" else {})}}
     existing = [d / f for d in dict.fromkeys([out, *dirs]) for f in RUN_FILES if (d / f).exists()]
     existing += [f for d in dirs for f in sorted((d / VALIDATED).glob("checkpoint_*.msgpack"))]
     if args.resume and args.overwrite:
@@ -550,6 +560,7 @@ def train(args: argparse.Namespace, run: Run) -> int:
     val_keys = episode_keys(args.val_seed, args.val_episodes)
     val_sets = validation_sets(run, val_keys, args.val_demand_spread)
     ed_val = {name: float(np.mean(distributed.fetch(ed(val_keys, sc)["reward"]))) for name, sc in val_sets}
+    scoring = [name for name, _ in (run.held_out if args.val_select == "held-out" else val_sets)]
     for b in best:  # a run written before validations were scored by their gain vs ED (one city)
         if "gain_vs_ed_pct" not in b:
             b["gain_vs_ed_pct"] = _gain(b["reward"], ed_val[run.names[0]]) if b["update"] else -np.inf
@@ -589,16 +600,16 @@ def train(args: argparse.Namespace, run: Run) -> int:
                                         **{k: f"{float(metrics[k][i, j]):.6g}" for k in LOG_FIELDS[3:]}, **by_city})
                 done += n
                 if done % val_every == 0 or done == config.updates:
-                    # every validation set's reward, scored by the mean gain vs ED over the sets
+                    # every validation set's reward, scored by the mean gain vs ED over the sets that select
                     actor = state.params["actor"]
                     rewards = {name: distributed.fetch(policies(actor, val_keys, sc, "mean")["reward"]).mean(1)
                                for name, sc in val_sets}
                     for i, d in enumerate(dirs):
                         gains = {name: _gain(float(r[i]), ed_val[name]) for name, r in rewards.items()}
-                        g = float(np.mean(list(gains.values())))
-                        r = float(np.mean([float(x[i]) for x in rewards.values()]))
+                        g = float(np.mean([gains[name] for name in scoring]))
+                        r = float(np.mean([float(rewards[name][i]) for name in scoring]))
                         vals[i].append({"update": done, "episodes": done * config.batch, "reward": f"{r:.6g}",
-                                        "ed_reward": f"{np.mean(list(ed_val.values())):.6g}",
+                                        "ed_reward": f"{np.mean([ed_val[name] for name in scoring]):.6g}",
                                         "gain_vs_ed_pct": f"{g:.4g}",
                                         **({f"gain_vs_ed_pct:{k}": f"{v:.4g}" for k, v in gains.items()}
                                            if len(gains) > 1 else {})})

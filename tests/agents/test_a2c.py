@@ -536,10 +536,33 @@ def test_validation_sets_reweighted_and_held_out_and_the_kept_policies(tmp_path,
                            (["--val-demand-spread", "100"], "--val-demand-spread must be in [0, 10]"),
                            (["--val-scenario", "grid2x2"], "other cities than --scenario"),
                            (["--val-scenario", "grid2x3", "--network", "mlp"], "--val-scenario needs --network gcn"),
-                           (["--val-scenario", "no_such_city"], "no_such_city")):
+                           (["--val-scenario", "no_such_city"], "no_such_city"),
+                           (["--val-select", "held-out"], "--val-select held-out needs --val-scenario")):
         assert train.main(["--scenario", "grid2x2", "--steps", "4", "--episodes", "8", *extra,
                            "--out", str(tmp_path / "bad")]) == 2
         assert message in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_val_select_held_out_keeps_the_checkpoint_best_on_the_held_out_city_alone(tmp_path):
+    """--val-select held-out: validations are scored by the held-out cities' gain alone (the city trained on
+    is still validated, in its own column), checkpoint_best is the update best by that score, and the run
+    records the rule (a resumed run must select the same way)."""
+    out = _train(tmp_path, "held", "--val-scenario", "grid2x3", "--val-select", "held-out", "--val-every", "2")
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["config"]["validation"]["select"] == "held-out"
+    with (out / "validation.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    assert [int(r["update"]) for r in rows] == [2, 4]
+    for r in rows:  # the score is the held-out city's gain, not the mean with the city trained on
+        assert float(r["gain_vs_ed_pct"]) == pytest.approx(float(r["gain_vs_ed_pct:grid2x3"]), abs=0.01)
+        assert "gain_vs_ed_pct:grid2x2" in r
+    assert float(rows[0]["ed_reward"]) == pytest.approx(summary["validation"]["ed"]["grid2x3"], rel=1e-5)
+    best = max(rows, key=lambda r: float(r["gain_vs_ed_pct"]))  # (the first of equal scores: a strict >)
+    assert summary["validation"]["best_update"] == int(best["update"])
+    plain = json.loads((_train(tmp_path, "all", "--val-scenario", "grid2x3", "--val-every", "2")
+                        / "summary.json").read_text())
+    assert "select" not in plain["config"]["validation"]  # the default, as runs from before the option
 
 
 def test_an_out_directory_that_cannot_be_made_is_refused_before_any_work(tmp_path, capsys):
