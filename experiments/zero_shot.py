@@ -2,7 +2,8 @@
 
     python experiments/zero_shot.py [--seeds 3] [--episodes 16000] [--data-dir ../shared/data]
                                     [--features paper scale-free] [--pairs A:B ...] [--returns batch|ed]
-                                    [--demand-spread S] [--val-demand-spread S] [--report-only | --reuse]
+                                    [--demand-spread S] [--val-demand-spread S] [--val-held-out]
+                                    [--report-only | --reuse]
 
 For each pair of cities (both directions; default: nyc_brooklyn <-> shenzhen_downtown_west, two
 real cities, and the NYC 4x4 stand-in <-> grid4x4, a reconstruction and a synthetic city), A2C-GNN is trained
@@ -27,7 +28,10 @@ transferred policies on their city's demand reweighted at random, episode by epi
 --demand-spread``, :mod:`amodjax.core.augment`), in ``<city>__demand_spread_<S>``, beside the target-trained
 ones, which train on the city as it is, and appends ``_demand_spread_<S>`` to the name; ``--val-demand-spread S``
 has the transferred policies also validate on their city reweighted and keep the best checkpoint by the mean over both
-(``train.py --val-demand-spread``), and appends ``_val_spread_<S>``.
+(``train.py --val-demand-spread``), and appends ``_val_spread_<S>``.  ``--val-held-out`` has each transferred policy
+also validate on every real city outside its pair and keep the checkpoint that does best on those alone
+(``train.py --val-scenario ... --val-select held-out``: model selection by cities never trained on, never the
+target), in ``<city>_..._val_held_out_<target>``, and appends ``_val_held_out``.
 Training runs go to ``runs/zero_shot/<features>/<city>``, shared by every pair a city is in (a run of
 other pairs retrains it, deterministically: the same checkpoints on the same machine and devices);
 the evaluations to ``runs/zero_shot/<features>/on_<target>__<a>-<b>.json``.  ``--report-only``
@@ -61,7 +65,7 @@ REAL_CITIES = ("chicago", "nyc_brooklyn", "nyc_man_north", "nyc_man_south", "rom
                "shenzhen_baoan", "shenzhen_downtown_east", "shenzhen_downtown_west", "washington_dc")
 FEATURES = ["paper", "scale_free"]  # both node-feature choices, by default
 DEFAULTS = {"seeds": 3, "episodes": 16_000, "features": FEATURES, "pairs": PAIRS,  # as typed when left out
-            "returns": "episode", "demand_spread": 0.0, "val_demand_spread": 0.0}
+            "returns": "episode", "demand_spread": 0.0, "val_demand_spread": 0.0, "val_held_out": False}
 EVAL_SEED, EVAL_EPISODES = 1_000_000, 50  # train.py's held-out evaluation demand seeds
 RETURNS_TEXT = {"episode": "within each episode", "batch": "over each update's batch",
                 "ed": "over each update's batch, of the rewards minus ED's on the same demand"}
@@ -70,12 +74,15 @@ WITHIN_PCT = 3.0  # issue 9: zero-shot within 3% of the policy trained on the ta
 
 def budget_difference(out: Path, episodes: int, returns: str = "episode", demand_spread: float = 0.0,
                       val_spread: float = 0.0, *, seeds: int | None = None, features: str | None = None,
-                      cities: list[str] | None = None, batch: int | None = None) -> str | None:
+                      cities: list[str] | None = None, batch: int | None = None,
+                      val_cities: list[str] | None = None) -> str | None:
     """What differs between the run in ``out`` and one of ``episodes`` per seed whose returns were standardised
     as ``returns`` says, whose demand was reweighted with ``demand_spread`` and whose validation also reweighted
     it with ``val_spread`` (``train.py --returns``, ``--demand-spread`` and ``--val-demand-spread``, in its seeds'
     configuration; runs from before an option have its default); and, where given, of ``seeds`` training seeds,
-    ``features``, trained on ``cities`` at ``batch`` episodes per update.  None if nothing differs."""
+    ``features``, trained on ``cities`` at ``batch`` episodes per update, and whose checkpoint was kept by its gain on
+    the held-out ``val_cities`` alone (``train.py --val-scenario ... --val-select held-out``; ``[]``: by the cities
+    trained on).  None if nothing differs."""
     if not (out / "summary.json").exists():
         return f"{out} holds no finished run"
     summary = json.loads((out / "summary.json").read_text())
@@ -99,7 +106,28 @@ def budget_difference(out: Path, episodes: int, returns: str = "episode", demand
             return f"{seed.parent} was trained with a demand spread of {used:g}, not {demand_spread:g}"
         if (used := config.get("validation", {}).get("demand_spread", 0.0)) != val_spread:
             return f"{seed.parent} validated with a demand spread of {used:g}, not {val_spread:g}"
+        wanted = None if val_cities is None else validation_choice(
+            {"validation": {"scenarios": list(val_cities), "select": "held-out"}})
+        if wanted is not None and (used := validation_choice(config)) != wanted:
+            return f"{seed.parent} kept its checkpoint by {used}, not by {wanted}"
     return None
+
+
+def validation_choice(config: dict) -> str:
+    """How a run's checkpoint was kept, in words: by the cities trained on (the default), by the mean over them and
+    held-out cities (``train.py --val-scenario``), or by held-out cities alone (``--val-select held-out``)."""
+    validation = config.get("validation", {})
+    held_out = " ".join(validation.get("scenarios", []))
+    if not held_out:
+        return "the cities trained on"
+    return f"held-out cities {held_out}" + ("" if validation.get("select", "all") == "held-out" else
+                                           " with the cities trained on")
+
+
+def held_out_cities(source: str, target: str) -> tuple[str, ...]:
+    """``--val-held-out``: the real cities a policy trained on ``source`` for ``target`` validates on, every one
+    but the two."""
+    return tuple(c for c in REAL_CITIES if c not in (source, target))
 
 
 def check_budget(out: Path, episodes: int, returns: str = "episode", demand_spread: float = 0.0,
@@ -129,13 +157,16 @@ def spread_tag(demand_spread: float, val_spread: float = 0.0) -> str:
 
 
 def train_city(city: str, features: str, args, runs: Path, demand_spread: float = 0.0,
-               val_spread: float = 0.0) -> Path:
-    """``city``'s run (``--demand-spread``: on its reweighted demand; ``--val-demand-spread``: validated on it too):
-    trained now, or, with ``--report-only`` or ``--reuse`` and a finished run of the same budget and options in
-    ``runs``, that one."""
-    tag = spread_tag(demand_spread, val_spread)
-    out = runs / features / (f"{city}_{tag}" if tag else city)  # <city>__demand_spread_<s>[_val_spread_<v>]
-    same = {"seeds": args.seeds, "features": features, "cities": [city]}  # all that the tables label
+               val_spread: float = 0.0, target: str | None = None) -> Path:
+    """``city``'s run (``--demand-spread``: on its reweighted demand; ``--val-demand-spread``: validated on it too;
+    a ``target``: its checkpoint kept by the real cities other than the two, :func:`held_out_cities`): trained now,
+    or, with ``--report-only`` or ``--reuse`` and a finished run of the same budget and options in ``runs``, that
+    one."""
+    val_cities = held_out_cities(city, target) if target else ()
+    tag = spread_tag(demand_spread, val_spread) + (f"_val_held_out_{target}" if target else "")
+    out = runs / features / (f"{city}_{tag}" if tag else city)  # <city>__demand_spread_<s>[_val_spread_<v>]...
+    same = {"seeds": args.seeds, "features": features, "cities": [city],  # all that the tables label
+            "val_cities": list(val_cities)}
     if args.report_only:
         return check_budget(out, args.episodes, args.returns, demand_spread, val_spread, **same)
     if args.reuse and budget_difference(out, args.episodes, args.returns, demand_spread, val_spread, **same) is None:
@@ -143,6 +174,7 @@ def train_city(city: str, features: str, args, runs: Path, demand_spread: float 
     rc = train.main(["--scenario", city, "--data-dir", str(args.data_dir), "--features", features,
                      "--returns", args.returns, "--demand-spread", str(demand_spread),
                      "--val-demand-spread", str(val_spread),
+                     *(["--val-scenario", *val_cities, "--val-select", "held-out"] if val_cities else []),
                      "--episodes", str(args.episodes), "--seeds", str(args.seeds),
                      "--out", str(out), "--overwrite", "--no-progress"])
     if rc != 0:
@@ -205,7 +237,9 @@ def command_options(args, defaults: dict) -> str:
     options = ""
     for name, default in defaults.items():
         value = getattr(args, name)
-        if value != default:
+        if value is True and default is False:  # a flag
+            options += f" --{name.replace('_', '-')}"
+        elif value != default:
             words = value if isinstance(value, list) else [value]
             options += f" --{name.replace('_', '-')} " + " ".join(":".join(w) if isinstance(w, tuple) else str(w)
                                                                   for w in words)
@@ -213,18 +247,20 @@ def command_options(args, defaults: dict) -> str:
 
 
 def results_name(pairs, returns: str = "episode", demand_spread: float = 0.0, val_spread: float = 0.0,
-                 features=FEATURES) -> str:
+                 features=FEATURES, val_held_out: bool = False) -> str:
     """``zero_shot`` for the default pairs, else ``zero_shot_<a>-<b>[__<c>-<d>...]`` (pairs in the given order);
     ``_returns_<returns>`` appended when the returns are not standardised per episode, as the reference's,
     ``_demand_spread_<s>`` when the transferred policies trained on reweighted demand (``_val_spread_<v>``: and
-    validated on it), and ``_scale_free`` for the scale-free features alone, so that they never replace a table of
-    the paper's features (a table of both, or of the paper's alone, has no suffix)."""
+    validated on it), ``_val_held_out`` when they kept their checkpoint by the real cities outside the pair, and
+    ``_scale_free`` for the scale-free features alone, so that they never replace a table of the paper's features
+    (a table of both, or of the paper's alone, has no suffix)."""
     name = "zero_shot" if list(pairs) == PAIRS else "zero_shot_" + "__".join(f"{a}-{b}" for a, b in pairs)
     name = name if returns == DEFAULTS["returns"] else f"{name}_returns_{returns}"
-    return name + spread_tag(demand_spread, val_spread) + ("_scale_free" if list(features) == ["scale_free"] else "")
+    return (name + spread_tag(demand_spread, val_spread) + ("_val_held_out" if val_held_out else "")
+            + ("_scale_free" if list(features) == ["scale_free"] else ""))
 
 
-def spread_text(demand_spread: float, val_spread: float = 0.0) -> str:
+def spread_text(demand_spread: float, val_spread: float = 0.0, val_held_out: bool = False) -> str:
     """How the transferred policies were trained and validated, for a table's caption."""
     text = ""
     if demand_spread:
@@ -234,6 +270,10 @@ def spread_text(demand_spread: float, val_spread: float = 0.0) -> str:
     if val_spread:
         text += (f"the transferred policies' checkpoint kept by the mean validation gain over their city as it is and "
                  f"reweighted (`train.py --val-demand-spread {val_spread:g}`); ")
+    if val_held_out:
+        text += ("the transferred policies' checkpoint kept by the mean validation gain over the real cities outside "
+                 "the pair, never trained on (`train.py --val-scenario ... --val-select held-out`; the target is never "
+                 "among them); ")
     return text
 
 
@@ -295,6 +335,10 @@ def main() -> None:
     p.add_argument("--val-demand-spread", type=float, default=DEFAULTS["val_demand_spread"],
                    help="the transferred policies also validate on their city reweighted with this spread and keep "
                         "the checkpoint with the best mean gain over both (train.py --val-demand-spread; default 0)")
+    p.add_argument("--val-held-out", action="store_true",
+                   help="the transferred policies also validate on every real city outside their pair and keep the "
+                        "checkpoint best on those alone (train.py --val-scenario ... --val-select held-out; needs "
+                        "those cities in --data-dir)")
     p.add_argument("--runs", type=Path, default=ROOT / "runs" / "zero_shot")
     p.add_argument("--report-only", action="store_true", help="evaluate the runs already in --runs")
     p.add_argument("--reuse", action="store_true",
@@ -313,22 +357,32 @@ def main() -> None:
         profiles = load_profiles(cities, args.data_dir)
     except ScenarioError as e:
         p.error(f"--pairs: {e}")
+    if args.val_held_out:
+        try:
+            for c in sorted({c for a, b in pairs for c in held_out_cities(a, b)}):
+                load_scenario(c, data_dir=args.data_dir)
+        except ScenarioError as e:
+            p.error(f"--val-held-out validates on every real city outside a pair: {e}")
     reuse_compilations(args.runs)
     t0 = time.perf_counter()
     transfer = (args.demand_spread, args.val_demand_spread)  # how the transferred policies train and validate
     tag = spread_tag(*transfer)
-    rows, records, trained_runs = [], [], {}  # (features, city, spreads) -> run directory: trained once
+    held = "_val_held_out" if args.val_held_out else ""
+    rows, records, trained_runs = [], [], {}  # (features, city, spreads, for target) -> run directory: trained once
+
+    def run_of(features: str, city: str, spreads: tuple, target: str | None = None) -> Path:
+        if (features, city, spreads, target) not in trained_runs:
+            trained_runs[features, city, spreads, target] = train_city(city, features, args, args.runs, *spreads,
+                                                                       target=target)
+        return trained_runs[features, city, spreads, target]
+
     for features in args.features:
         for a, b in pairs:
-            for city in (a, b):
-                for spreads in dict.fromkeys(((0.0, 0.0), transfer)):  # target-trained, transferred
-                    if (features, city, spreads) not in trained_runs:
-                        trained_runs[features, city, spreads] = train_city(city, features, args, args.runs, *spreads)
-            for source, target in ((a, b), (b, a)):
-                runs = {source: trained_runs[features, source, transfer],
-                        target: trained_runs[features, target, (0.0, 0.0)]}
+            for source, target in ((a, b), (b, a)):  # (with --val-held-out, a transferred run per direction)
+                runs = {source: run_of(features, source, transfer, target if args.val_held_out else None),
+                        target: run_of(features, target, (0.0, 0.0))}
                 r = evaluate_on(target, runs, args.seeds, args.data_dir,
-                                args.runs / features / f"on_{target}__{a}-{b}{tag}.json")
+                                args.runs / features / f"on_{target}__{a}-{b}{tag}{held}.json")
                 transferred, trained = gain(r[source], r["ed"]), gain(r[target], r["ed"])
                 vs_target = float(100 * (np.mean(r[source]) - np.mean(r[target])) / abs(np.mean(r[target])))
                 # issue 9: above ED on every pair; within 3% of the target-trained policy between two real cities
@@ -337,6 +391,7 @@ def main() -> None:
                 within = vs_target >= -WITHIN_PCT
                 ok = above and (within or not real)
                 records.append({"features": features, "source": source, "target": target, "ed_reward": r["ed"],
+                                "validation_cities": list(held_out_cities(source, target)) if args.val_held_out else [],
                                 "transferred_rewards": r[source], "target_trained_rewards": r[target],
                                 "transferred_vs_target_pct": vs_target, "above_ed_every_seed": above,
                                 "real_pair": real, "within_pct": within, "target_met": ok})
@@ -349,7 +404,7 @@ def main() -> None:
     command = "python experiments/zero_shot.py" + command_options(args, DEFAULTS)
     table = "\n".join([
         f"Zero-shot transfer of A2C-GNN ({args.seeds} training seeds x {args.episodes} episodes per city, returns "
-        f"standardised {RETURNS_TEXT[args.returns]}; {spread_text(*transfer)}"
+        f"standardised {RETURNS_TEXT[args.returns]}; {spread_text(*transfer, args.val_held_out)}"
         f"{EVAL_EPISODES} held-out demand seeds, paired; reward gain vs ED, mean ± std over seeds).",
         "",
         "| features | trained on -> run on | transferred vs ED | trained on the target vs ED | "
@@ -361,11 +416,12 @@ def main() -> None:
         *profile_lines(profiles), "", runtime_line(runtime, train_s, command, args.report_only, args.reuse), ""])
     print("\n" + table)
     RESULTS.mkdir(parents=True, exist_ok=True)
-    name = results_name(pairs, args.returns, *transfer, features=args.features)
+    name = results_name(pairs, args.returns, *transfer, features=args.features, val_held_out=args.val_held_out)
     (RESULTS / f"{name}.md").write_text(table)
     (RESULTS / f"{name}.json").write_text(json.dumps({"seeds": args.seeds, "episodes": args.episodes,
                                                       "returns": args.returns, "demand_spread": args.demand_spread,
                                                       "val_demand_spread": args.val_demand_spread,
+                                                      "val_held_out": args.val_held_out,
                                                       "report_only": args.report_only, "runtime_s": runtime,
                                                       "train_s": train_s, "results": records,
                                                       "demand_profiles": profiles}, indent=2))

@@ -187,6 +187,8 @@ def test_zero_shot_names_its_results_and_refuses_a_repeated_pair(monkeypatch):
     assert zero_shot.results_name(pair, "ed", features=["paper"]) == zero_shot.results_name(pair, "ed")
     assert (zero_shot.results_name([("nyc_brooklyn", "chicago")], "ed", 1.0, 1.0)
             == "zero_shot_nyc_brooklyn-chicago_returns_ed_demand_spread_1_val_spread_1")
+    assert (zero_shot.results_name(pair, "ed", features=["paper"], val_held_out=True)
+            == "zero_shot_washington_dc-shenzhen_downtown_east_returns_ed_val_held_out")
     from amodjax.agents.a2c import RETURNS
 
     assert set(zero_shot.RETURNS_TEXT) == set(RETURNS)  # every --returns choice has its words in the tables
@@ -204,6 +206,11 @@ def test_zero_shot_names_its_results_and_refuses_a_repeated_pair(monkeypatch):
     assert zero_shot.command_options(args, zero_shot.DEFAULTS) == ""
     args.pairs, args.seeds = [("nyc_brooklyn", "chicago")], 5
     assert zero_shot.command_options(args, zero_shot.DEFAULTS) == " --seeds 5 --pairs nyc_brooklyn:chicago"
+    args.val_held_out = True  # a flag, as typed
+    assert zero_shot.command_options(args, zero_shot.DEFAULTS).endswith("nyc_brooklyn:chicago --val-held-out")
+    assert zero_shot.held_out_cities("chicago", "rome") == tuple(
+        c for c in zero_shot.REAL_CITIES if c not in ("chicago", "rome"))
+    assert len(zero_shot.held_out_cities("nyc4x4", "grid4x4")) == len(zero_shot.REAL_CITIES)
 
 
 def test_a_report_only_run_refuses_runs_of_another_budget_or_returns(monkeypatch, tmp_path):
@@ -237,11 +244,30 @@ def test_a_report_only_run_refuses_runs_of_another_budget_or_returns(monkeypatch
         "a2c": {"returns": "ed", "batch": 2}, "env": {"features": "scale_free"}}}))
     same = {"seeds": 2, "features": "scale-free", "cities": ["grid3x3", "grid2x3"], "batch": 2}
     assert zero_shot.budget_difference(tmp_path, 100, "ed", **same) is None
+    # --val-held-out: the checkpoint kept by the held-out cities alone, those named and no others
+    assert "kept its checkpoint by the cities trained on, not by held-out cities rome" in zero_shot.budget_difference(
+        tmp_path, 100, "ed", **same, val_cities=["rome"])
+    recorded = json.loads((tmp_path / "seed_0" / "summary.json").read_text())
+    for validation, message in [({"scenarios": ["rome"]}, "by held-out cities rome with the cities trained on, not"),
+                                ({"scenarios": ["chicago"], "select": "held-out"}, "by held-out cities chicago, not"),
+                                ({"scenarios": ["rome"], "select": "held-out"}, None)]:
+        recorded["config"]["validation"] = validation
+        (tmp_path / "seed_0" / "summary.json").write_text(json.dumps(recorded))
+        difference = zero_shot.budget_difference(tmp_path, 100, "ed", **same, val_cities=["rome"])
+        assert difference is None if message is None else message in difference
+    assert "held-out cities rome, not by the cities trained on" in zero_shot.budget_difference(
+        tmp_path, 100, "ed", **same, val_cities=[])
     for other, message in [({"seeds": 3}, "holds 2 training seed(s), not 3"),
                            ({"features": "paper"}, "has 'scale_free' features, not 'paper'"),
                            ({"cities": ["grid3x3", "star3"]}, "was trained on grid3x3 grid2x3, not grid3x3 star3"),
                            ({"batch": 4}, "was trained at 2 episodes per update, not 4")]:
         assert message in zero_shot.budget_difference(tmp_path, 100, "ed", **{**same, **other})
+
+
+def test_zero_shot_val_held_out_needs_every_real_city_before_training(monkeypatch, capsys, tmp_path):
+    err = _refused(monkeypatch, capsys, "zero_shot", "--pairs", "grid2x2:grid3x3", "--val-held-out",
+                   "--data-dir", str(tmp_path))
+    assert "--val-held-out validates on every real city outside a pair: " in err and "chicago" in err
 
 
 def test_zero_shot_refuses_an_unknown_city_before_training(monkeypatch, capsys):
@@ -314,8 +340,9 @@ def test_zero_shot_pairs_each_transferred_run_with_the_target_trained_one_both_w
     zero_shot = _import_experiment(monkeypatch, "zero_shot")
     trained, evaluated = [], []
 
-    def train_city(city, features, args, runs, demand_spread=0.0, val_spread=0.0):
-        out = runs / features / (city + zero_shot.spread_tag(demand_spread, val_spread))
+    def train_city(city, features, args, runs, demand_spread=0.0, val_spread=0.0, target=None):
+        out = runs / features / (city + zero_shot.spread_tag(demand_spread, val_spread)
+                                 + (f"_val_held_out_{target}" if target else ""))
         out.mkdir(parents=True)
         (out / "summary.json").write_text(json.dumps({"wall_s": 60.0}))
         trained.append(out.name)
@@ -334,7 +361,7 @@ def test_zero_shot_pairs_each_transferred_run_with_the_target_trained_one_both_w
                                       "--runs", str(tmp_path / "runs")])
     zero_shot.main()
     tag = "_demand_spread_1_val_spread_0.5"
-    assert trained == ["grid2x2", "grid2x2" + tag, "grid3x3", "grid3x3" + tag]
+    assert trained == ["grid2x2" + tag, "grid3x3", "grid3x3" + tag, "grid2x2"]  # each once
     assert evaluated == [  # (target, {city: its run}, evaluation file): the source's transferred run, the target's own
         ("grid3x3", {"grid2x2": "grid2x2" + tag, "grid3x3": "grid3x3"}, f"on_grid3x3__grid2x2-grid3x3{tag}.json"),
         ("grid2x2", {"grid3x3": "grid3x3" + tag, "grid2x2": "grid2x2"}, f"on_grid2x2__grid2x2-grid3x3{tag}.json")]
@@ -345,6 +372,25 @@ def test_zero_shot_pairs_each_transferred_run_with_the_target_trained_one_both_w
     table = (tmp_path / "results" / f"{name}.md").read_text()
     assert "`train.py --demand-spread 1`" in table and "`train.py --val-demand-spread 0.5`" in table
     assert "--demand-spread 1.0 --val-demand-spread 0.5" in table and "(4.0 min training)" in table
+    # --val-held-out: a transferred run per direction (validated on the real cities outside its pair), in the table
+    trained.clear(), evaluated.clear()
+    monkeypatch.setattr(zero_shot, "REAL_CITIES", ("grid2x3", "grid2x2", "grid3x2"))  # (synthetic: no data needed)
+    monkeypatch.setattr(sys, "argv", ["zero_shot.py", "--pairs", "grid2x2:grid3x3", "grid2x2:grid4x4",
+                                      "--features", "paper", "--seeds", "2", "--val-held-out",
+                                      "--runs", str(tmp_path / "held")])
+    zero_shot.main()
+    assert trained == ["grid2x2_val_held_out_grid3x3", "grid3x3", "grid3x3_val_held_out_grid2x2", "grid2x2",
+                       "grid2x2_val_held_out_grid4x4", "grid4x4", "grid4x4_val_held_out_grid2x2"]
+    assert [e[2] for e in evaluated] == ["on_grid3x3__grid2x2-grid3x3_val_held_out.json",
+                                         "on_grid2x2__grid2x2-grid3x3_val_held_out.json",
+                                         "on_grid4x4__grid2x2-grid4x4_val_held_out.json",
+                                         "on_grid2x2__grid2x2-grid4x4_val_held_out.json"]
+    name = "zero_shot_grid2x2-grid3x3__grid2x2-grid4x4_val_held_out"
+    result = json.loads((tmp_path / "results" / f"{name}.json").read_text())
+    assert result["val_held_out"] and result["results"][0]["validation_cities"] == ["grid2x3", "grid3x2"]
+    assert result["results"][2]["validation_cities"] == ["grid2x3", "grid3x2"]  # grid2x2 -> grid4x4: not the pair
+    table = (tmp_path / "results" / f"{name}.md").read_text()
+    assert "`train.py --val-scenario ... --val-select held-out`" in table and "--val-held-out`" in table
 
 
 def test_paper_tables_report_only_refuses_runs_that_are_not_there(tmp_path, monkeypatch, capsys):
