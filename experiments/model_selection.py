@@ -8,10 +8,11 @@ Every kept policy is evaluated, unchanged, on ``CITY``, never trained on: the 50
 the zero-shot tables (``zero_shot.EVAL_SEED``), paired with ED.  Then each selection rule picks, per
 training seed, the update with the best mean validation gain over its sets:
 
-* the cities trained on, as they are (``train.py``'s default);
+* the cities trained on, as they are (``train.py``'s choice when it validates on nothing else);
 * those and the cities reweighted (``train.py --val-demand-spread``), where the run validated on them;
-* the held-out validation cities (``train.py --val-scenario``), where there are some;
-* every validation set;
+* the held-out validation cities (``train.py --val-scenario``), where there are some (``train.py --val-select
+  held-out`` keeps this rule's choice as ``checkpoint_best``);
+* every validation set (``train.py``'s choice by default when there are several);
 * the last policy;
 * the target itself, an upper bound for any rule (the target's demand seeds pick the policy: not a method).
 
@@ -44,10 +45,10 @@ from amodjax.core.episode import episode_keys
 from amodjax.core.scenario import ScenarioError
 
 RULES = {  # name -> how the tables describe it
-    "trained": "the cities trained on, as they are (default)",
+    "trained": "the cities trained on, as they are (default without other sets)",
     "reweighted": "the cities trained on, as they are and reweighted (`--val-demand-spread`)",
-    "held_out": "the held-out validation cities (`--val-scenario`)",
-    "all": "every validation set",
+    "held_out": "the held-out validation cities (`--val-scenario`; `--val-select held-out`)",
+    "all": "every validation set (default with several)",
     "last": "the last policy",
     "oracle": "the target itself (an upper bound, not a method)",
 }
