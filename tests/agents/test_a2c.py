@@ -505,6 +505,7 @@ def test_validation_sets_reweighted_and_held_out_and_the_kept_policies(tmp_path,
     # a resumed run must validate the same way; trained and evaluated on the one city
     assert summary["config"]["validation"]["demand_spread"] == 1.0
     assert summary["config"]["validation"]["scenarios"] == ["grid2x3"]
+    assert "select" not in summary["config"]["validation"]  # --val-select all, the default: as runs from before it
     assert summary["cities"] == ["grid2x2"] and "by_city" not in summary["final_eval"]
     # ED's validation reward on the reweighted set: validation episode i on the city reweighted by its own key
     plain = with_headroom(load_scenario("grid2x2", steps=4))
@@ -560,9 +561,6 @@ def test_val_select_held_out_keeps_the_checkpoint_best_on_the_held_out_city_alon
     assert float(rows[0]["ed_reward"]) == pytest.approx(summary["validation"]["ed"]["grid2x3"], rel=1e-5)
     best = max(rows, key=lambda r: float(r["gain_vs_ed_pct"]))  # (the first of equal scores: a strict >)
     assert summary["validation"]["best_update"] == int(best["update"])
-    plain = json.loads((_train(tmp_path, "all", "--val-scenario", "grid2x3", "--val-every", "2")
-                        / "summary.json").read_text())
-    assert "select" not in plain["config"]["validation"]  # the default, as runs from before the option
 
 
 def test_an_out_directory_that_cannot_be_made_is_refused_before_any_work(tmp_path, capsys):
