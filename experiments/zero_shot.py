@@ -51,7 +51,7 @@ import jax
 import numpy as np
 
 from amodjax.agents.a2c import RETURNS
-from amodjax.cities import load_scenario
+from amodjax.cities import base_city, load_scenario
 from amodjax.cli import evaluate, train
 from amodjax.cli.options import FEATURES_METAVAR, features_arg, positive_int
 from amodjax.core.augment import check_spread
@@ -109,6 +109,9 @@ def budget_difference(out: Path, episodes: int, returns: str = "episode", demand
         wanted = None if val_cities is None else validation_choice(
             {"validation": {"scenarios": list(val_cities), "select": "held-out"}})
         if wanted is not None and (used := validation_choice(config)) != wanted:
+            if used.startswith(wanted):  # the same cities, averaged with the ones trained on
+                return (f"{seed.parent} kept its checkpoint by the mean over its held-out cities and the cities "
+                        "trained on, not by the held-out cities alone")
             return f"{seed.parent} kept its checkpoint by {used}, not by {wanted}"
     return None
 
@@ -127,7 +130,8 @@ def validation_choice(config: dict) -> str:
 def held_out_cities(source: str, target: str) -> tuple[str, ...]:
     """``--val-held-out``: the real cities a policy trained on ``source`` for ``target`` validates on, every one
     but the two."""
-    return tuple(c for c in REAL_CITIES if c not in (source, target))
+    pair = {base_city(source), base_city(target)}  # (a sub-city's own city is no held-out city)
+    return tuple(c for c in REAL_CITIES if c not in pair)
 
 
 def check_budget(out: Path, episodes: int, returns: str = "episode", demand_spread: float = 0.0,
@@ -357,7 +361,10 @@ def main() -> None:
         profiles = load_profiles(cities, args.data_dir)
     except ScenarioError as e:
         p.error(f"--pairs: {e}")
-    if args.val_held_out:
+    if args.val_held_out and args.val_demand_spread:
+        p.error("--val-held-out keeps the checkpoint by the held-out cities alone: --val-demand-spread would not "
+                "count (give one of the two)")
+    if args.val_held_out and not args.report_only:  # (--report-only validates nothing)
         try:
             for c in sorted({c for a, b in pairs for c in held_out_cities(a, b)}):
                 load_scenario(c, data_dir=args.data_dir)

@@ -211,6 +211,7 @@ def test_zero_shot_names_its_results_and_refuses_a_repeated_pair(monkeypatch):
     assert zero_shot.held_out_cities("chicago", "rome") == tuple(
         c for c in zero_shot.REAL_CITIES if c not in ("chicago", "rome"))
     assert len(zero_shot.held_out_cities("nyc4x4", "grid4x4")) == len(zero_shot.REAL_CITIES)
+    assert "chicago" not in zero_shot.held_out_cities("nyc_brooklyn", "chicago[0-3]")  # nor a sub-city's own city
 
 
 def test_a_report_only_run_refuses_runs_of_another_budget_or_returns(monkeypatch, tmp_path):
@@ -248,7 +249,8 @@ def test_a_report_only_run_refuses_runs_of_another_budget_or_returns(monkeypatch
     assert "kept its checkpoint by the cities trained on, not by held-out cities rome" in zero_shot.budget_difference(
         tmp_path, 100, "ed", **same, val_cities=["rome"])
     recorded = json.loads((tmp_path / "seed_0" / "summary.json").read_text())
-    for validation, message in [({"scenarios": ["rome"]}, "by held-out cities rome with the cities trained on, not"),
+    for validation, message in [({"scenarios": ["rome"]}, "by the mean over its held-out cities and the cities trained "
+                                                          "on, not by the held-out cities alone"),
                                 ({"scenarios": ["chicago"], "select": "held-out"}, "by held-out cities chicago, not"),
                                 ({"scenarios": ["rome"], "select": "held-out"}, None)]:
         recorded["config"]["validation"] = validation
@@ -268,6 +270,11 @@ def test_zero_shot_val_held_out_needs_every_real_city_before_training(monkeypatc
     err = _refused(monkeypatch, capsys, "zero_shot", "--pairs", "grid2x2:grid3x3", "--val-held-out",
                    "--data-dir", str(tmp_path))
     assert "--val-held-out validates on every real city outside a pair: " in err and "chicago" in err
+
+
+def test_zero_shot_val_held_out_refuses_a_validation_spread_that_would_not_count(monkeypatch, capsys):
+    err = _refused(monkeypatch, capsys, "zero_shot", "--val-held-out", "--val-demand-spread", "1")
+    assert "--val-demand-spread would not count" in err
 
 
 def test_zero_shot_refuses_an_unknown_city_before_training(monkeypatch, capsys):

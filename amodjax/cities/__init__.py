@@ -43,6 +43,14 @@ def available_scenarios() -> list[str]:
     return ["gridNxM", "starN", "fieldGxG", "metroGxG", "NAME[REGIONS;knn=K]", *sorted(PRESETS)]
 
 
+def base_city(name: str) -> str:
+    """The city a sub-city name cuts from: ``"chicago[0-3;knn=2]"`` -> ``"chicago"`` (a name without a selection
+    is its own base)."""
+    while m := SUBCITY.match(name):
+        name = m["base"]
+    return name
+
+
 def parse_subcity(spec: str, name: str) -> tuple[list[int] | None, int | None]:
     """``"18-21,26;knn=3"`` -> ``([18, 19, 20, 21, 26], 3)``; ``None`` for every region / the induced graph."""
     regions, knn, selected = None, None, ""

@@ -162,8 +162,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     v.add_argument("--val-select", choices=VAL_SELECT, default="all",
                    help="which validation sets pick checkpoint_best: all of them (default; the mean gain vs ED over "
                         "every set), or held-out: the --val-scenario cities alone, so that the policy kept is the one "
-                        "that does best on cities it does not train on (validation.csv's gain_vs_ed_pct is the score "
-                        "chosen by; each set's gain has its own column)")
+                        "that does best on cities it does not train on (validation.csv's reward, ed_reward and "
+                        "gain_vs_ed_pct, and summary.json's validation, are then the held-out cities' means; each "
+                        "set's gain has its own column; the final evaluation stays on the cities trained on)")
     e = p.add_argument_group("final evaluation")
     e.add_argument("--eval-episodes", type=int, default=50)
     e.add_argument("--eval-seed", type=seed_arg, default=1_000_000, help="demand seeds not used in training")
@@ -428,6 +429,9 @@ def prepare(args: argparse.Namespace) -> Run:
         raise ValueError(f"--val-scenario needs --network gcn (an {config.network} is sized to the cities trained on)")
     if args.val_select == "held-out" and not args.val_scenario:
         raise ValueError("--val-select held-out needs --val-scenario (the held-out cities that pick the checkpoint)")
+    if args.val_select == "held-out" and args.val_demand_spread:
+        raise ValueError("--val-select held-out picks the checkpoint by the --val-scenario cities alone, so "
+                         "--val-demand-spread's reweighted sets would not count: give one of the two")
     held_out = [(name, scenario_from_args(args, name)) for name in args.val_scenario]
     env = AMoDEnv(env_config_from_args(args))
     out: Path = args.out

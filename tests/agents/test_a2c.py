@@ -538,7 +538,9 @@ def test_validation_sets_reweighted_and_held_out_and_the_kept_policies(tmp_path,
                            (["--val-scenario", "grid2x2"], "other cities than --scenario"),
                            (["--val-scenario", "grid2x3", "--network", "mlp"], "--val-scenario needs --network gcn"),
                            (["--val-scenario", "no_such_city"], "no_such_city"),
-                           (["--val-select", "held-out"], "--val-select held-out needs --val-scenario")):
+                           (["--val-select", "held-out"], "--val-select held-out needs --val-scenario"),
+                           (["--val-select", "held-out", "--val-scenario", "grid2x3", "--val-demand-spread", "1"],
+                            "--val-demand-spread's reweighted sets would not count")):
         assert train.main(["--scenario", "grid2x2", "--steps", "4", "--episodes", "8", *extra,
                            "--out", str(tmp_path / "bad")]) == 2
         assert message in capsys.readouterr().err

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from amodjax.cities import load_scenario, parse_subcity
+from amodjax.cities import base_city, load_scenario, parse_subcity
 from amodjax.core.scenario import ScenarioError, knn_adjacency, to_numpy
 
 INNER = [18, 19, 20, 21, 26, 27, 28, 29, 34, 35, 36, 37, 42, 43, 44, 45]
@@ -40,6 +40,11 @@ def test_a_disjoint_selection_with_knn_has_every_region_connected():
     np.testing.assert_array_equal(complete, np.ones((3, 3)))
     whole = load_scenario("grid4x4[all;knn=2]")
     assert whole.num_regions == 16
+
+
+def test_base_city_strips_the_selection():
+    assert base_city("chicago[0-3;knn=2]") == base_city("chicago") == "chicago"
+    assert base_city("metro8x8[18-21][0,1]") == "metro8x8"
 
 
 def test_parse_subcity():
