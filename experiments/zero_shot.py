@@ -353,6 +353,9 @@ def main() -> None:
         p.error("--report-only and --reuse: give one (--report-only trains nothing)")
     check_demand_spread(p, args.demand_spread)
     check_demand_spread(p, args.val_demand_spread, "--val-demand-spread")
+    if args.val_held_out and args.val_demand_spread:
+        p.error("--val-held-out keeps the checkpoint by the held-out cities alone: --val-demand-spread would not "
+                "count (give one of the two)")
     pairs = [tuple(pair) for pair in args.pairs]
     if repeated := repeated_pairs(pairs):
         p.error(f"--pairs {' '.join(repeated)}: a pair already given (each pair runs both ways)")
@@ -361,9 +364,6 @@ def main() -> None:
         profiles = load_profiles(cities, args.data_dir)
     except ScenarioError as e:
         p.error(f"--pairs: {e}")
-    if args.val_held_out and args.val_demand_spread:
-        p.error("--val-held-out keeps the checkpoint by the held-out cities alone: --val-demand-spread would not "
-                "count (give one of the two)")
     if args.val_held_out and not args.report_only:  # (--report-only validates nothing)
         try:
             for c in sorted({c for a, b in pairs for c in held_out_cities(a, b)}):
