@@ -106,25 +106,25 @@ def budget_difference(out: Path, episodes: int, returns: str = "episode", demand
             return f"{seed.parent} was trained with a demand spread of {used:g}, not {demand_spread:g}"
         if (used := config.get("validation", {}).get("demand_spread", 0.0)) != val_spread:
             return f"{seed.parent} validated with a demand spread of {used:g}, not {val_spread:g}"
-        wanted = None if val_cities is None else validation_choice(
-            {"validation": {"scenarios": list(val_cities), "select": "held-out"}})
-        if wanted is not None and (used := validation_choice(config)) != wanted:
-            if used.startswith(wanted):  # the same cities, averaged with the ones trained on
+        validation = config.get("validation", {})
+        used = list(validation.get("scenarios", [])), validation.get("select", "all")
+        if val_cities is not None and used != (wanted := (list(val_cities), "held-out" if val_cities else "all")):
+            if used[0] == wanted[0]:  # the same cities, averaged with the ones trained on
                 return (f"{seed.parent} kept its checkpoint by the mean over its held-out cities and the cities "
                         "trained on, not by the held-out cities alone")
-            return f"{seed.parent} kept its checkpoint by {used}, not by {wanted}"
+            return (f"{seed.parent} kept its checkpoint by {validation_choice(*used)}, "
+                    f"not by {validation_choice(*wanted)}")
     return None
 
 
-def validation_choice(config: dict) -> str:
-    """How a run's checkpoint was kept, in words: by the cities trained on (the default), by the mean over them and
-    held-out cities (``train.py --val-scenario``), or by held-out cities alone (``--val-select held-out``)."""
-    validation = config.get("validation", {})
-    held_out = " ".join(validation.get("scenarios", []))
-    if not held_out:
+def validation_choice(scenarios: list[str], select: str) -> str:
+    """How a run's checkpoint was kept, in words, from its held-out cities (``train.py --val-scenario``) and
+    ``--val-select``: by the cities trained on (none held out), by the mean over those and the held-out ones, or by
+    the held-out ones alone."""
+    if not scenarios:
         return "the cities trained on"
-    return f"held-out cities {held_out}" + ("" if validation.get("select", "all") == "held-out" else
-                                           " with the cities trained on")
+    cities = " ".join(scenarios)
+    return f"held-out cities {cities}" + ("" if select == "held-out" else " with the cities trained on")
 
 
 def held_out_cities(source: str, target: str) -> tuple[str, ...]:
