@@ -50,11 +50,11 @@ class RebalancingSolver:
     backend:    a registered backend: ``"auto"`` (default: ``ssp`` below 32 regions, ``pd`` from
                 there on) | ``"ssp"`` | ``"pd"`` (exact, certified) | ``"admm"`` | ``"boxosqp"``
                 | ``"highs"``.
-    iterations: fixed budget; ``None`` = backend default (ssp: ``N + N // 2`` augmentations,
+    iterations: fixed budget; ``None`` = backend default (ssp: ``4 N`` iterations of its loop,
                 pd: ``4 N`` phases, admm: 1000 ADMM iterations, boxosqp: 4000 maximum iterations).
-    rounds:     ssp only: Bellman-Ford rounds per augmentation (= longest augmenting path
-                in forward arcs that is found exactly); ``None`` = 5 for ``N <= 32``, else
-                ``ceil(log2 N) + 4``.
+    rounds:     ssp only: the most Bellman-Ford rounds one search runs (in whole chunks of
+                ``ssp.CHUNK``); ``None`` = as many as it needs, so every path is a shortest
+                one; fewer find exactly the paths of at most that many forward arcs.
     rho:        admm only: ADMM penalty (on the scaled problem).
     noise:      admm/boxosqp: relative size of the random cost tie-break (needs ``key``).
     repair_rounds: greedy nearest-source rounds in :func:`repair` before its final
