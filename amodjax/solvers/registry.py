@@ -52,9 +52,10 @@ class RebalancingSolver:
                 | ``"highs"``.
     iterations: fixed budget; ``None`` = backend default (ssp: ``4 N`` iterations of its loop,
                 pd: ``4 N`` phases, admm: 1000 ADMM iterations, boxosqp: 4000 maximum iterations).
-    rounds:     ssp only: the most Bellman-Ford rounds one search runs (in whole chunks of
-                ``ssp.CHUNK``); ``None`` = as many as it needs, so every path is a shortest
-                one; fewer find exactly the paths of at most that many forward arcs.
+    rounds:     ssp only: ``None`` (default) = each search runs as many Bellman-Ford rounds as
+                it needs, so every path is a shortest one; a number R <= N cuts every search
+                to R rounds (rounded up to ``1 + k ssp.CHUNK``), which finds the shortest paths
+                of at most that many forward arcs and can cost more than the optimum.
     rho:        admm only: ADMM penalty (on the scaled problem).
     noise:      admm/boxosqp: relative size of the random cost tie-break (needs ``key``).
     repair_rounds: greedy nearest-source rounds in :func:`repair` before its final

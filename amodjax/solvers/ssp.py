@@ -13,6 +13,7 @@ in chunks of ``CHUNK`` rounds, one chunk per iteration of the loop, so the rare 
 needs more costs its own instance another iteration rather than every instance a nested loop.
 A budget of iterations (default ``4 N``) bounds the loop; a deficit left when it runs out would
 be filled by :func:`~amodjax.solvers.common.repair` (none is, on the benchmark's instances).
+Exact for integer travel times, the simulator's: the potentials are sums of them, exact in float32.
 Cost grows like ``N^3`` per instance: fast at city size (~20-35 us per instance at N=16 in a
 vmapped batch of 1024 on 2 CPU cores), slow beyond ``N ~ 100`` (``pd`` is the default there).
 """
@@ -26,7 +27,8 @@ from amodjax.solvers.common import INF, min_and_first_argmin, repair
 from amodjax.solvers.registry import RebalancingSolver, register
 
 # Bellman-Ford rounds per iteration: a fresh search relaxes the columns, then CHUNK times the rows and the
-# columns.  3 ran ED rollouts of the NYC stand-in fastest of 1-5 (4: 0.89x, 2: 0.98x, 1: 0.6x; 2026-12-21).
+# columns.  3 ran ED rollouts of the NYC stand-in fastest of 1-5 (ad hoc, 2026-12-21: 1, 2, 4 and 5 at 0.68x,
+# 0.97-1.0x, 0.88-0.89x and 0.77x the episodes per second of 3).
 CHUNK = 3
 
 
@@ -38,53 +40,55 @@ def _relax(d_from, arcs, d_to, p_to):
     return jnp.where(better, best, d_to), jnp.where(better, arg, p_to), better
 
 
-def _search(cost_t, back, spare, p_col, to_sink, labels, fresh):
+def _search(cost_t, back, spare, pot_col, to_sink, labels, fresh):
     """A chunk of Bellman-Ford rounds from the regions with spare vehicles.
 
     cost_t: (N, N) cost of the forward arc row i -> column j, indexed (j, i); back: (N, N) of
-    the backward arc column j -> row i (``-cost`` where ``x_ij > 0``, else inf); p_col: (N,)
+    the backward arc column j -> row i (``-cost`` where ``x_ij > 0``, else inf); pot_col: (N,)
     the columns' potentials; to_sink: (N,) reduced cost of the arc from a deficit column to the
     sink (inf elsewhere; :func:`_step`); labels: the distances and predecessors (rows, row predecessor columns,
     columns, column predecessor rows) the last chunk left, ignored where ``fresh``.  Returns the
     new labels, the column distances in reduced costs and whether the labels are final below the
     sink: every reduced cost is >= 0, so a shortest path to a node nearer than the sink runs
-    through nodes nearer still, each relaxed after its last change, and once a half-round lowers
-    no column below the sink's distance, those distances and the paths to them are exact.  (The
+    through nodes no farther, and every node's successors were relaxed after its last change
+    except a column lowered in the last half-round; once that half-round lowers no column below
+    the sink's distance, the distances below it and the paths to them are exact.  (The
     rounds run in true costs: reduced costs shift every candidate of a node by the same amount,
     so the labels and predecessors are the same, ties included, and nothing is recomputed.)
     """
     n = spare.shape[0]
     start_row = jnp.where(spare > 0, 0.0, INF)
-    d_col, p_col_new, _ = _relax(start_row, cost_t, jnp.full(n, INF), jnp.full(n, -1))
+    d_col, pred_col, _ = _relax(start_row, cost_t, jnp.full(n, INF), jnp.full(n, -1))
     d_row, pred_row, old_col, old_pred_col = labels
     d_row = jnp.where(fresh, start_row, d_row)
     pred_row = jnp.where(fresh, -1, pred_row)
-    d_col, pred_col = jnp.where(fresh, d_col, old_col), jnp.where(fresh, p_col_new, old_pred_col)
+    d_col, pred_col = jnp.where(fresh, d_col, old_col), jnp.where(fresh, pred_col, old_pred_col)
     for _ in range(CHUNK):
         d_row, pred_row, _ = _relax(d_col, back, d_row, pred_row)
         d_col, pred_col, better = _relax(d_row, cost_t, d_col, pred_col)
-    reduced_col = d_col + p_col
+    reduced_col = d_col + pot_col
     final = ~jnp.any(better & (reduced_col < (reduced_col + to_sink).min()))
     return (d_row, pred_row, d_col, pred_col), reduced_col, final
 
 
-def _walk(x, spare, p_col, p_row, col, delta):
+def _walk(x, spare, pred_col, pred_row, col, delta):
     """One arc pair back along the residual path from column ``col``: its row (forward arc row ->
     ``col``), the column before it (backward arc, unless the row is the path's start), the
     bottleneck so far and whether the row starts the path."""
-    row = jnp.maximum(p_col[col], 0)
-    prev = p_row[row]
+    row = jnp.maximum(pred_col[col], 0)
+    prev = pred_row[row]
     start = prev < 0
     prev = jnp.maximum(prev, 0)
     return row, prev, jnp.minimum(delta, jnp.where(start, spare[row], x[row, prev])), start
 
 
-def _add_path(x, spare, p_col, p_row, sink, delta, capped):
+def _add_path(x, spare, pred_col, pred_row, sink, delta):
     """``x`` with the residual path to column ``sink`` (column <- row (forward arc) <- column
     (backward arc) ... <- a row with spare vehicles, through the predecessors) carrying its
-    bottleneck (``delta`` at most); returns it, the amount and the source row (0 moved where
-    no source is reached within N rows).  Only a search cut short (``capped``, static) can
-    leave a path that is not simple; then a path that would make a flow negative moves nothing.
+    bottleneck (``delta`` at most); returns it, the amount and the source row.  Each node has one
+    predecessor, so a walk that reaches a source within N rows is a simple path (each backward arc
+    loses at most its flow, once); one that does not (possible only after a search cut short by
+    ``rounds``) moves nothing.
 
     The first CHUNK + 1 arc pairs (every path of a one-chunk search) are unrolled and added by
     one scatter; a longer path's remainder by loops that run only when an instance of the batch
@@ -95,7 +99,7 @@ def _add_path(x, spare, p_col, p_row, sink, delta, capped):
     rows, cols, signs = [], [], []
     for _ in range(min(CHUNK + 1, n)):
         active = ~done
-        row, prev, walked, start = _walk(x, spare, p_col, p_row, col, delta)
+        row, prev, walked, start = _walk(x, spare, pred_col, pred_row, col, delta)
         source = jnp.where(active & start, row, source)
         delta = jnp.where(active, walked, delta)
         rows += [row, row]
@@ -111,7 +115,7 @@ def _add_path(x, spare, p_col, p_row, sink, delta, capped):
 
     def longer(carry):  # the bottleneck and source of the rest of a longer path
         s, col, _, delta, source = carry
-        row, prev, delta, start = _walk(x, spare, p_col, p_row, col, delta)
+        row, prev, delta, start = _walk(x, spare, pred_col, pred_row, col, delta)
         return s + 1, prev, start, delta, jnp.where(start, row, source)
 
     _, _, done, delta, source = jax.lax.while_loop(more, longer, (len(rows) // 2, col, done, delta, source))
@@ -121,16 +125,12 @@ def _add_path(x, spare, p_col, p_row, sink, delta, capped):
 
     def add_longer(carry):
         s, col, ended, new_x = carry
-        row, prev, _, start = _walk(x, spare, p_col, p_row, col, delta)
+        row, prev, _, start = _walk(x, spare, pred_col, pred_row, col, delta)
         new_x = new_x.at[row, col].add(delta).at[row, prev].add(jnp.where(start, 0, -delta))
         return s + 1, prev, start, new_x
 
     carry = (len(rows) // 2, rest, unrolled_done | (delta == 0), new_x)
-    new_x = jax.lax.while_loop(lambda c: ~c[2] & (c[0] < n), add_longer, carry)[3]
-    if not capped:  # a simple path: delta is at most each backward arc's flow, added once
-        return new_x, delta, source
-    delta = jnp.where(jnp.all(new_x >= 0), delta, 0)
-    return jnp.where(delta > 0, new_x, x), delta, source
+    return jax.lax.while_loop(lambda c: ~c[2] & (c[0] < n), add_longer, carry)[3], delta, source
 
 
 def _step(x, spare, deficit, potential, labels, fresh, rounds, cost, cost_t, max_rounds):
@@ -139,22 +139,24 @@ def _step(x, spare, deficit, potential, labels, fresh, rounds, cost, cost_t, max
 
     ``potential`` = (rows (N,), columns (N,), sink ()) keeps every residual arc's reduced cost
     ``c_ij - p_i + p_j`` >= 0 (zero potentials start it: the plan is then the diagonal, cost 0);
-    after a search each node's potential drops by its distance, capped at the sink's.
+    when a search finds a path, each node's potential drops by its reduced distance, capped at
+    the sink's.
     """
     n = spare.shape[0]
-    p_row, p_col, p_sink = potential
-    to_sink = jnp.where(deficit > 0, p_sink - p_col, INF)
-    labels, reduced_col, final = _search(cost_t, jnp.where(x > 0, -cost, INF), spare, p_col, to_sink, labels, fresh)
+    pot_row, pot_col, pot_sink = potential
+    to_sink = jnp.where(deficit > 0, pot_sink - pot_col, INF)
+    labels, reduced_col, final = _search(cost_t, jnp.where(x > 0, -cost, INF), spare, pot_col, to_sink, labels, fresh)
     rounds = jnp.where(fresh, 1, rounds) + CHUNK
-    done_search = final | (rounds >= max_rounds)
+    # a search cut short by `rounds` runs that many rounds: its labels are not exact, nor are the potentials after it
+    done_search = (final & (max_rounds > n)) | (rounds >= max_rounds)
     d_row, pred_row, d_col, pred_col = labels
     reach = jnp.where(deficit > 0, d_col, INF)  # the nearest deficit in true costs, as without potentials
     sink = jnp.argmin(reach).astype(jnp.int32)
     found = done_search & (reach[sink] < INF)
-    x, delta, source = _add_path(x, spare, pred_col, pred_row, sink, jnp.where(found, deficit[sink], 0),
-                                 capped=max_rounds <= n)
-    step = jnp.where(found, reduced_col[sink] + to_sink[sink], 0.0)
-    potential = (p_row - jnp.minimum(d_row + p_row, step), p_col - jnp.minimum(reduced_col, step), p_sink - step)
+    x, delta, source = _add_path(x, spare, pred_col, pred_row, sink, jnp.where(found, deficit[sink], 0))
+    step = reduced_col[sink] + to_sink[sink]  # the sink's reduced distance
+    lowered = (pot_row - jnp.minimum(d_row + pot_row, step), pot_col - jnp.minimum(reduced_col, step), pot_sink - step)
+    potential = jax.tree.map(lambda new, old: jnp.where(found, new, old), lowered, potential)
     idx = jnp.arange(n)
     spare, deficit = spare - delta * (idx == source), deficit - delta * (idx == sink)
     return x, spare, deficit, potential, labels, done_search, rounds, ~done_search | (delta > 0)
