@@ -76,6 +76,16 @@ def _restore(path: Path, state: dict, target):
     return restored
 
 
+def seed_runs(path: str | Path) -> list[Path]:
+    """The ``seed_<s>/`` runs of a train.py ``--seeds K`` directory, by seed; ``[]`` for anything else
+    (a single run, a file, a path that does not exist)."""
+    path = Path(path)
+    if not path.is_dir() or (path / BEST).exists():
+        return []
+    runs = [p for p in path.glob("seed_*") if p.is_dir() and p.name[len("seed_"):].isdigit()]
+    return sorted(runs, key=lambda p: int(p.name[len("seed_"):]))
+
+
 def resolve(path: str | Path, name: str = BEST) -> Path:
     """A checkpoint file: ``path`` itself, or checkpoint ``name`` (default: the best) inside a run directory.
 

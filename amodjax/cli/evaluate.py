@@ -56,7 +56,8 @@ def parse_args(argv=None) -> argparse.Namespace:
             action.nargs = "+"
     p.add_argument("--policy", nargs="+", default=["ed"], type=policy_name,
                    help=f"one or more of {', '.join(n for n in registry.names() if n != 'checkpoint')}, "
-                        "checkpoint:PATH (a train.py run directory or checkpoint file); mpc:H sets the MPC horizon")
+                        "checkpoint:PATH (a train.py run directory or checkpoint file; a run of several seeds gives "
+                        "one policy per seed); mpc:H sets the MPC horizon")
     p.add_argument("--action", choices=ACTION_MODES, default="mean",
                    help="for checkpoint policies: Dirichlet mean (default) or sampled actions (the reference)")
     p.add_argument("--episodes", type=positive_int, default=100, help="episodes (= demand seeds) per policy")
@@ -109,6 +110,7 @@ def main(argv=None) -> int:
         distributed.initialize(args)
         distributed.check_same_options(args, unread=("out", "table", "csv"))  # process 0 alone writes
         episode_sharding(args.devices)  # a count of devices JAX does not see is refused before any work
+        args.policy = trained.per_seed(args.policy)  # checkpoint:RUN of a --seeds K run: each seed's policy
         for what, names in (("--policy", args.policy), ("--scenario", args.scenario)):
             names = [os.path.normpath(n) for n in names]  # checkpoint:RUN and checkpoint:RUN/ are one policy
             twice = sorted({n for n in names if names.count(n) > 1})

@@ -50,3 +50,16 @@ def check_fits(name: str, env, scenario) -> None:
 
     file = checkpoint.resolve(arg)
     check_compatible(checkpoint.load_meta(file), env, scenario, str(file))
+
+
+def per_seed(names: list[str]) -> list[str]:
+    """``names`` with each ``checkpoint:DIR`` of a train.py ``--seeds K`` run replaced by its seeds'
+    ``checkpoint:DIR/seed_<s>``, in seed order (one policy each); other names as they are."""
+    from amodjax.agents import checkpoint
+
+    out = []
+    for name in names:
+        base, arg = split_name(name)
+        runs = checkpoint.seed_runs(arg) if base == "checkpoint" and arg else []
+        out.extend([f"checkpoint:{run}" for run in runs] or [name])
+    return out

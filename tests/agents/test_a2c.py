@@ -297,6 +297,14 @@ def test_several_seeds_train_together_like_separate_runs(tmp_path):
     assert across["seeds"] == [5, 6] and across["reward_gain_vs_ed_pct"]["mean"] == pytest.approx(np.mean(gains))
     with pytest.raises(FileNotFoundError, match="several seeds"):
         checkpoint.resolve(both)
+    # evaluate.py's checkpoint:DIR of such a run: one policy per seed, each its own final evaluation
+    out = tmp_path / "eval.json"
+    assert evaluate.main(["--scenario", "grid2x2", "--steps", "4", "--policy", f"checkpoint:{both}", "--episodes",
+                          "2", "--batch", "2", "--seed", "1000000", "--out", str(out)]) == 0
+    results = json.loads(out.read_text())["results"]
+    assert [r["policy"] for r in results] == [f"checkpoint:{both / 'seed_5'}", f"checkpoint:{both / 'seed_6'}"]
+    for r, s in zip(results, per_seed, strict=True):
+        assert r["reward"]["mean"] == pytest.approx(s["final_eval"]["policy"]["reward"]["mean"], rel=1e-6)
 
 
 def test_a_run_without_a_validated_policy_points_to_its_last_checkpoint(tmp_path):
