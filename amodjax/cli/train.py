@@ -351,6 +351,18 @@ def divergence(metrics: dict, first_update: int, seeds: list[int]) -> str | None
     return None
 
 
+def progress_postfix(metrics: dict, names: list[str]) -> dict[str, str]:
+    """The progress bar's figures for the last chunk of updates, means over seeds and updates: reward, served
+    trips and rebalancing cost, and with several cities each city's reward (``metrics['reward_by_city']``:
+    (seeds, updates, cities))."""
+    means = {label: float(np.mean(metrics[key])) for label, key in
+             (("reward", "reward"), ("served", "served_demand"), ("reb_cost", "rebalancing_cost"))}
+    if len(names) > 1:
+        by_city = np.asarray(metrics["reward_by_city"]).mean((0, 1))
+        means.update({name: float(r) for name, r in zip(names, by_city, strict=True)})
+    return {label: f"{v:.0f}" for label, v in means.items()}
+
+
 def _gain(reward: float, ed_reward: float) -> float:
     return 100 * (reward - ed_reward) / abs(ed_reward)
 
@@ -635,9 +647,7 @@ def train(args: argparse.Namespace, run: Run) -> int:
                                     {**run.base_meta, "seed": seeds[i], "wall_s": wall, "best": best[i]})
                 saved = done
                 bar.update(n)
-                bar.set_postfix(reward=f"{float(metrics['reward'].mean()):.0f}",
-                                served=f"{float(metrics['served_demand'].mean()):.0f}",
-                                reb_cost=f"{float(metrics['rebalancing_cost'].mean()):.0f}")
+                bar.set_postfix(progress_postfix(metrics, run.names))
     except KeyboardInterrupt:
         bar.close()
         return interrupted(args, saved)

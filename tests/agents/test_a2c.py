@@ -650,3 +650,13 @@ def test_a_sweep_refuses_a_checkpoint_that_does_not_fit_a_later_city_before_any_
     out, err = capsys.readouterr()
     assert "is an MLP for 4 regions; this city has 6" in err
     assert "grid2x2" not in out and not (tmp_path / "sweep.json").exists()  # nothing evaluated, nothing lost
+
+
+def test_the_progress_bar_shows_each_citys_reward_when_training_on_several():
+    """The postfix: reward, served, rebalancing cost over seeds and updates; each city's reward with several."""
+    metrics = {"reward": jnp.array([[1.0, 3.0]]), "served_demand": jnp.array([[2.0, 2.0]]),
+               "rebalancing_cost": jnp.array([[5.0, 7.0]]),
+               "reward_by_city": jnp.array([[[10.0, 100.0], [20.0, 300.0]]])}  # (seeds, updates, cities)
+    assert train.progress_postfix(metrics, ["grid2x2"]) == {"reward": "2", "served": "2", "reb_cost": "6"}
+    assert train.progress_postfix(metrics, ["a", "b"]) == {"reward": "2", "served": "2", "reb_cost": "6",
+                                                           "a": "15", "b": "200"}
