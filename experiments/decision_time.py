@@ -11,7 +11,8 @@ matching):
   the default actor at its initial parameters: the time does not depend on what it learned.
 * MPC-standard: building and solving one window LP (HiGHS dual simplex, ``--mpc-horizon`` steps
   of perfect-foresight demand), as :func:`amodjax.policies.mpc.solve_window` does at every step;
-  median of up to 3 solves, or "> limit" when HiGHS stops at ``--mpc-time-limit`` seconds.
+  median of 3 solves up to 64 stations and one solve above, or "> limit" when HiGHS stops at
+  ``--mpc-time-limit`` seconds.
 
 Writes ``experiments/results/decision_time.{md,json,png}``; the paper's claim is that the
 learned policy's decision is fast and grows slowly with the network, the LP's super-linearly.
@@ -102,11 +103,12 @@ def mpc_decision_ms(scenario, state, requests_of, horizon: int, time_limit: floa
         try:
             solve_window(*args, time_limit=time_limit)
         except RuntimeError:  # HiGHS stopped at the time limit
-            return {"mpc_ms": None, "mpc_window": k, "mpc_timed_out_s": time_limit}
+            return {"mpc_ms": None, "mpc_window": k, "mpc_timed_out_s": time_limit, "mpc_solves": 1}
         times.append(time.perf_counter() - t0)
         if times[-1] > 10:  # one slow solve is measurement enough
             break
-    return {"mpc_ms": 1e3 * float(np.median(times)), "mpc_window": k, "mpc_timed_out_s": None}
+    return {"mpc_ms": 1e3 * float(np.median(times)), "mpc_window": k, "mpc_timed_out_s": None,
+            "mpc_solves": len(times)}
 
 
 def plot(rows: list[dict], path: Path) -> None:
@@ -157,17 +159,20 @@ def main() -> None:
         rows.append(row)
         print(row, flush=True)
     lines = ["| stations | GCN forward (ms) | pd solve (ms) | A2C-GNN decision (ms) | "
-             f"MPC-standard, {args.mpc_horizon}-step window (ms) | MPC / A2C-GNN |", "|---|---|---|---|---|---|"]
+             f"MPC-standard, {args.mpc_horizon}-step window (ms) | MPC solves timed | MPC / A2C-GNN |",
+             "|---|---|---|---|---|---|---|"]
     for r in rows:
         mpc = f"{r['mpc_ms']:,.0f}" if r["mpc_ms"] is not None else f"> {r['mpc_timed_out_s'] * 1e3:,.0f} (time limit)"
         ratio = f"{r['mpc_ms'] / r['decision_ms']:,.0f}x" if r["mpc_ms"] is not None else "-"
         lines.append(f"| {r['stations']} | {r['gcn_forward_ms']:.2f} | {r['pd_solve_ed_ms']:.2f} | "
-                     f"{r['decision_ms']:.2f} | {mpc} | {ratio} |")
+                     f"{r['decision_ms']:.2f} | {mpc} | {r['mpc_solves']} | {ratio} |")
     last = rows[-1]
     verdict = (f"A full A2C-GNN decision at {last['stations']} stations: {last['decision_ms']:.1f} ms "
                f"(target < {TARGET_MS:.0f} ms: {'met' if last['decision_ms'] < TARGET_MS else 'NOT met'}).")
     runtime = time.perf_counter() - t_start
-    table = "\n".join(lines) + f"\n\n{verdict}\nRuntime {runtime:.0f} s on {jax.devices()[0].device_kind}.\n"
+    table = "\n".join(lines) + (f"\n\nA2C-GNN: the median of {args.repeats} calls. MPC-standard: the median of "
+                                 "the solves timed (3 up to 64 stations, 1 above, where one solve takes seconds)."
+                                 f"\n{verdict}\nRuntime {runtime:.0f} s on {jax.devices()[0].device_kind}.\n")
     print("\n" + table)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.with_suffix(".md").write_text(table)

@@ -17,9 +17,11 @@ geography discretised at every granularity ``g``.  A2C-GNN runs, seeds 0 .. K-1 
 
 Each seed's best validated checkpoint runs unchanged on ``field{g}x{g}`` for g = 4, 6, ..., 20
 (paired with ED on the same held-out demand seeds: 50 episodes up to 12x12, 16 above), and
-MPC-standard (perfect foresight, HiGHS) where it is fast enough (``--mpc-up-to``, 4 episodes).
-Writes ``experiments/results/granularity.{md,json,png}``: the reward relative to ED at every g
-and relative to MPC-standard where it ran.  Training runs go to ``runs/granularity/``;
+MPC-standard (perfect foresight, HiGHS) where it is fast enough (``--mpc-up-to``), with every policy
+again on its 4 episodes (the first 4 held-out demand seeds).
+Writes ``experiments/results/granularity.{md,json,png}`` (``granularity_paper.*`` with ``--features paper``):
+the reward relative to ED at every g and relative to MPC-standard where it ran.  Training runs go
+to ``runs/granularity/`` (``runs/granularity_paper/``);
 ``--resume`` continues runs an earlier invocation left unfinished (a finished one is only
 re-evaluated), ``--report-only`` evaluates the runs as they are.
 """
@@ -43,6 +45,7 @@ ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "experiments" / "results"
 SINGLE, MULTI = ["field4x4"], ["field4x4", "field6x6", "field8x8", "field10x10"]
 EVAL_SEED = 1_000_000  # train.py's held-out evaluation demand seeds
+MPC_EPISODES = 4  # MPC-standard solves one LP per step: the first 4 of the held-out demand seeds, every policy
 
 
 def train_run(name: str, cities: list[str], episodes: int, batch: int, args, init: Path | None = None) -> Path:
@@ -74,13 +77,20 @@ def evaluate_at(g: int, runs: dict[str, Path], args) -> dict:
                  for name, run in runs.items()}}
     if g <= args.mpc_up_to:  # the first episodes of the same demand seeds, MPC in the checkpoints' environment
         mpc_out = args.runs / f"eval_{target}_mpc.json"
-        rc = evaluate.main(["--scenario", target, "--policy", "mpc", policies[1], "ed", "--episodes", "4",
+        rc = evaluate.main(["--scenario", target, "--policy", "mpc", *policies, "--episodes", str(MPC_EPISODES),
                             "--seed", str(EVAL_SEED), "--out", str(mpc_out)])
         if rc != 0:
             raise SystemExit(f"MPC on {target} failed with exit code {rc}")
         mpc = {r["policy"]: r["reward"]["mean"] for r in json.loads(mpc_out.read_text())["results"]}
-        result["mpc_4_episodes"] = {"mpc": mpc["mpc"], "ed": mpc["ed"], "single_seed_0": mpc[policies[1]]}
+        result["mpc_episodes"] = {"mpc": mpc["mpc"], "ed": mpc["ed"],
+                                  **{name: [mpc[f"checkpoint:{run / f'seed_{s}'}"] for s in range(args.seeds)]
+                                     for name, run in runs.items()}}
     return result
+
+
+def _mean_sd(gains: np.ndarray) -> str:
+    """A table cell: the mean ± sd over seeds of gains in %."""
+    return f"{gains.mean():+.2f}% ± {gains.std(ddof=1):.2f}" if gains.size > 1 else f"{gains[0]:+.2f}%"
 
 
 def _yes(ok: bool) -> str:
@@ -97,18 +107,24 @@ def plot(rows: list[dict], names: dict[str, str], path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(5.5, 3.5))
-    g = [r["g"] for r in rows]
-    for key, label in names.items():
-        gains = np.array([pct(r[key], r["ed"]) for r in rows])  # (G, seeds)
-        ax.errorbar(g, gains.mean(1), yerr=gains.std(1, ddof=1) if gains.shape[1] > 1 else None, marker="o",
-                    capsize=3, label=label)
-    ax.axhline(0, color="grey", lw=0.8)
-    ax.set_xlabel("granularity g (g x g regions)")
-    ax.set_ylabel("reward vs ED (%)")
-    ax.set_xticks(g)
-    ax.grid(True, alpha=0.3)
-    ax.legend(fontsize=8)
+    with_mpc = [r for r in rows if "mpc_episodes" in r]
+    fig, axes = plt.subplots(1, 2 if with_mpc else 1, figsize=(11 if with_mpc else 5.5, 3.5), squeeze=False)
+    panels = [(axes[0, 0], rows, lambda r, key: pct(r[key], r["ed"]), "reward vs ED (%)")]
+    if with_mpc:  # where MPC-standard ran, on its episodes
+        panels.append((axes[0, 1], with_mpc, lambda r, key: pct(r["mpc_episodes"][key], r["mpc_episodes"]["mpc"]),
+                       f"reward vs MPC-standard (%, {MPC_EPISODES} episodes)"))
+    for ax, some, gain, ylabel in panels:
+        g = [r["g"] for r in some]
+        for key, label in names.items():
+            gains = np.array([gain(r, key) for r in some])  # (G, seeds)
+            ax.errorbar(g, gains.mean(1), yerr=gains.std(1, ddof=1) if gains.shape[1] > 1 else None, marker="o",
+                        capsize=3, label=label)
+        ax.axhline(0, color="grey", lw=0.8)
+        ax.set_xlabel("granularity g (g x g regions)")
+        ax.set_ylabel(ylabel)
+        ax.set_xticks(g)
+        ax.grid(True, alpha=0.3)
+    axes[0, 0].legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=150)
 
@@ -125,11 +141,14 @@ def main() -> None:
     p.add_argument("--features", default="scale_free", type=features_arg, metavar=FEATURES_METAVAR)
     p.add_argument("--granularities", type=positive_int, nargs="+", default=list(range(4, 21, 2)))
     p.add_argument("--mpc-up-to", type=int, default=8, help="run MPC-standard up to this granularity")
-    p.add_argument("--runs", type=Path, default=ROOT / "runs" / "granularity")
+    p.add_argument("--runs", type=Path, help="training runs (default runs/granularity, with the paper's features "
+                   "runs/granularity_paper)")
     again = p.add_mutually_exclusive_group()
     again.add_argument("--resume", action="store_true", help="continue the runs an earlier invocation left")
     again.add_argument("--report-only", action="store_true", help="evaluate the runs as they are")
     args = p.parse_args()
+    stem = "granularity" if args.features == "scale_free" else f"granularity_{args.features}"  # the results' names
+    args.runs = args.runs or ROOT / "runs" / stem
     reuse_compilations(args.runs)
     t0 = time.perf_counter()
     runs = {"single": train_run("single_4x4", SINGLE, args.episodes, 2, args)}  # the default batch
@@ -149,16 +168,14 @@ def main() -> None:
              "multi_from_none": f"trained on 4x4-10x10 from scratch ({args.multi_episodes} episodes)"}
     names = {key: names[key] for key in runs}
     lines = [f"| g | regions | episodes | {' | '.join(f'{label}: vs ED' for label in names.values())} | "
-             "MPC-standard vs ED (4 episodes) | trained on 4x4, seed 0, vs MPC-standard (4 episodes) |",
-             "|---|---|---|" + "---|" * (len(names) + 2)]
+             f"MPC-standard vs ED ({MPC_EPISODES} episodes) | "
+             f"{' | '.join(f'{label}: vs MPC-standard' for label in names.values())} |",
+             "|---|---|---|" + "---|" * (2 * len(names) + 1)]
     for r in rows:
-        cells = []
-        for key in names:
-            gains = pct(r[key], r["ed"])
-            cells.append(f"{gains.mean():+.2f}% ± {gains.std(ddof=1):.2f}" if gains.size > 1 else f"{gains[0]:+.2f}%")
-        mpc = r.get("mpc_4_episodes")
-        mpc_cells = ([f"{pct(mpc['mpc'], mpc['ed']):+.2f}%", f"{pct(mpc['single_seed_0'], mpc['mpc']):+.2f}%"]
-                     if mpc else ["not run", "-"])
+        cells = [_mean_sd(pct(r[key], r["ed"])) for key in names]
+        mpc = r.get("mpc_episodes")
+        mpc_cells = ([f"{pct(mpc['mpc'], mpc['ed']):+.2f}%", *(_mean_sd(pct(mpc[key], mpc["mpc"])) for key in names)]
+                     if mpc else ["not run", *("-" for _ in names)])
         lines.append(f"| {r['g']} | {r['g'] ** 2} | {r['episodes']} | {' | '.join(cells)} | "
                      f"{' | '.join(mpc_cells)} |")
     above = [f"{label}: {_yes(all(pct(r[key], r['ed']).mean() > 0 for r in rows))} "
@@ -171,16 +188,20 @@ def main() -> None:
         f"`python experiments/granularity.py {' '.join(sys.argv[1:])}`", "", *lines, "",
         "Above ED at every granularity, mean over seeds (the issue's target is for a policy trained on "
         f"4x4-10x10): {'; '.join(above)}.",
+        *([f"From scratch, the 4x4-10x10 policy has {args.multi_episodes} episodes "
+           f"({args.multi_episodes // args.multi_batch} updates) against the 4x4 policy's {args.episodes} "
+           f"({args.episodes // 2} updates), from which the curriculum run starts."]
+          if "multi_from_none" in runs else []),
         f"Runtime on the 2-core CPU machine: training {train_s / 60:.1f} min (the runs' wall time), evaluation "
         f"{eval_s / 60:.1f} min, this invocation {(time.perf_counter() - t0) / 60:.1f} min"
         f"{' (--resume: runs trained earlier were re-evaluated, not retrained)' if args.resume else ''}.", ""])
     print("\n" + text)
     RESULTS.mkdir(parents=True, exist_ok=True)
-    (RESULTS / "granularity.md").write_text(text)
+    (RESULTS / f"{stem}.md").write_text(text)
     doc = {"rows": rows, "args": {k: str(v) for k, v in vars(args).items()}, "training_s": train_s,
            "evaluation_s": eval_s}
-    (RESULTS / "granularity.json").write_text(json.dumps(doc, indent=2))
-    plot(rows, names, RESULTS / "granularity.png")
+    (RESULTS / f"{stem}.json").write_text(json.dumps(doc, indent=2))
+    plot(rows, names, RESULTS / f"{stem}.png")
 
 
 if __name__ == "__main__":
