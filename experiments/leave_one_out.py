@@ -122,14 +122,16 @@ def resolve_left_out(left_out: list[str], cities: list[str]) -> list[str]:
 
 
 def results_name(left_out: list[str], cities: list[str], returns: str = DEFAULTS["returns"],
-                 demand_spread: float = 0.0) -> str:
+                 demand_spread: float = 0.0, features: str = DEFAULTS["features"]) -> str:
     """``leave_one_out`` for the default four folds of the default ten cities, ``leave_one_out_all`` for all
     ten of them (``--left-out all``), else ``leave_one_out_<a>__<b>...`` (the left-out cities in the given
     order): other folds never overwrite the default table; ``_returns_<returns>`` is appended when the returns
     are not standardised as the reference's, then ``_demand_spread_<s>`` for nine-city policies trained on reweighted
-    demand.  The name says only those: a run of the default folds with another
-    budget, or of the same folds with other ``--cities``, writes over its namesake."""
-    suffix = ("" if returns == DEFAULTS["returns"] else f"_returns_{returns}") + spread_tag(demand_spread)
+    demand, then ``_<features>`` for features other than the default scale-free ones.  The name says only
+    those: a run of the default folds with another budget, or of the same folds with other ``--cities``,
+    writes over its namesake."""
+    suffix = (("" if returns == DEFAULTS["returns"] else f"_returns_{returns}") + spread_tag(demand_spread)
+              + ("" if features == DEFAULTS["features"] else f"_{features}"))
     if list(cities) == DEFAULTS["cities"]:
         if list(left_out) == DEFAULTS["left_out"]:
             return "leave_one_out" + suffix
@@ -195,12 +197,15 @@ def main() -> None:
     p.add_argument("--cities", nargs="+", default=DEFAULTS["cities"], help="the cities (default: the ten)")
     p.add_argument("--left-out", nargs="+", default=DEFAULTS["left_out"], metavar="CITY",
                    help=f"the cities left out in turn, among --cities, or 'all' (default: {' '.join(LEFT_OUT)})")
-    p.add_argument("--runs", type=Path, default=ROOT / "runs" / "leave_one_out")
+    p.add_argument("--runs", type=Path, help="training runs (default runs/leave_one_out, runs/leave_one_out_paper with "
+                   "the paper's features)")
     p.add_argument("--report-only", action="store_true", help="evaluate the runs already trained")
     p.add_argument("--reuse", action="store_true",
                    help="reuse the finished runs in --runs of this budget and these options instead of retraining "
                         "them")
     args = p.parse_args()
+    args.runs = args.runs or ROOT / "runs" / ("leave_one_out" + ("" if args.features == DEFAULTS["features"]
+                                                                 else f"_{args.features}"))
     check_demand_spread(p, args.demand_spread)
     if args.report_only and args.reuse:
         p.error("--report-only and --reuse: give one (--report-only trains nothing)")
@@ -226,7 +231,7 @@ def main() -> None:
     text = report(rows, args, runtime, train_s, profiles)
     print("\n" + text)
     RESULTS.mkdir(parents=True, exist_ok=True)
-    name = results_name(left_out, args.cities, args.returns, args.demand_spread)
+    name = results_name(left_out, args.cities, args.returns, args.demand_spread, args.features)
     (RESULTS / f"{name}.md").write_text(text)
     doc = {"rows": rows, "args": {k: str(v) for k, v in vars(args).items()}, "runtime_s": runtime, "train_s": train_s}
     (RESULTS / f"{name}.json").write_text(json.dumps(doc, indent=2))

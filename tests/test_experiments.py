@@ -138,6 +138,8 @@ def test_leave_one_out_names_its_results_by_the_folds(monkeypatch):
     assert name(leave_one_out.DEFAULTS["left_out"], ten, "batch") == "leave_one_out_returns_batch"
     assert name(["rome"], ten, "batch") == "leave_one_out_rome_returns_batch"
     assert name(["nyc_brooklyn"], ten, "ed", 1.0) == "leave_one_out_nyc_brooklyn_returns_ed_demand_spread_1"
+    assert name(leave_one_out.DEFAULTS["left_out"], ten, features="paper") == "leave_one_out_paper"  # not the default's
+    assert name(["rome"], ten, "ed", features="scale_free") == "leave_one_out_rome_returns_ed"
     assert name(leave_one_out.DEFAULTS["left_out"], ten, "episode", 0.0) == "leave_one_out"
 
 
