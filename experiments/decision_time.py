@@ -41,6 +41,7 @@ from amodjax.solvers import rebalance
 
 ROOT = Path(__file__).resolve().parents[1]
 TARGET_MS = 100.0  # issue 9: a full decision at 400 stations within 100 ms on 2 cores
+MPC_REPEATS, MPC_REPEATS_UP_TO = 3, 64  # MPC solves timed per size up to this many stations; one above (seconds each)
 STEPS = 40  # episode length: long enough for MPC's default 30-step window from step 3
 
 
@@ -155,7 +156,7 @@ def main() -> None:
         row = {"stations": stations, "city": f"grid{g}x{g}",
                **a2c_decision_ms(env, scenario, key, matched, args.repeats),
                **mpc_decision_ms(scenario, state, requests_of, args.mpc_horizon, args.mpc_time_limit,
-                                 3 if stations <= 64 else 1)}
+                                 MPC_REPEATS if stations <= MPC_REPEATS_UP_TO else 1)}
         rows.append(row)
         print(row, flush=True)
     lines = ["| stations | GCN forward (ms) | pd solve (ms) | A2C-GNN decision (ms) | "
@@ -171,7 +172,8 @@ def main() -> None:
                f"(target < {TARGET_MS:.0f} ms: {'met' if last['decision_ms'] < TARGET_MS else 'NOT met'}).")
     runtime = time.perf_counter() - t_start
     table = "\n".join(lines) + (f"\n\nA2C-GNN: the median of {args.repeats} calls. MPC-standard: the median of "
-                                 "the solves timed (3 up to 64 stations, 1 above, where one solve takes seconds)."
+                                 f"the solves timed ({MPC_REPEATS} up to {MPC_REPEATS_UP_TO} stations, 1 above, "
+                                 "where one solve takes seconds)."
                                  f"\n{verdict}\nRuntime {runtime:.0f} s on {jax.devices()[0].device_kind}.\n")
     print("\n" + table)
     args.out.parent.mkdir(parents=True, exist_ok=True)

@@ -44,6 +44,7 @@ from amodjax.cli.options import FEATURES_METAVAR, features_arg, positive_int
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "experiments" / "results"
 SINGLE, MULTI = ["field4x4"], ["field4x4", "field6x6", "field8x8", "field10x10"]
+SINGLE_BATCH = 2  # episodes per update on 4x4 alone: train.py's default
 EVAL_SEED = 1_000_000  # train.py's held-out evaluation demand seeds
 MPC_EPISODES = 4  # MPC-standard solves one LP per step: the first 4 of the held-out demand seeds, every policy
 
@@ -151,7 +152,7 @@ def main() -> None:
     args.runs = args.runs or ROOT / "runs" / stem
     reuse_compilations(args.runs)
     t0 = time.perf_counter()
-    runs = {"single": train_run("single_4x4", SINGLE, args.episodes, 2, args)}  # the default batch
+    runs = {"single": train_run("single_4x4", SINGLE, args.episodes, SINGLE_BATCH, args)}
     for init in args.multi_init:
         start = runs["single"] if init == "single" else None
         runs[f"multi_from_{init}"] = train_run(f"multi_4x4_10x10_from_{init}", MULTI, args.multi_episodes,
@@ -190,7 +191,7 @@ def main() -> None:
         f"4x4-10x10): {'; '.join(above)}.",
         *([f"From scratch, the 4x4-10x10 policy has {args.multi_episodes} episodes "
            f"({args.multi_episodes // args.multi_batch} updates) against the 4x4 policy's {args.episodes} "
-           f"({args.episodes // 2} updates), from which the curriculum run starts."]
+           f"({args.episodes // SINGLE_BATCH} updates), from which the curriculum run starts."]
           if "multi_from_none" in runs else []),
         f"Runtime on the 2-core CPU machine: training {train_s / 60:.1f} min (the runs' wall time), evaluation "
         f"{eval_s / 60:.1f} min, this invocation {(time.perf_counter() - t0) / 60:.1f} min"

@@ -68,12 +68,6 @@ def kept_policies(seed_dir: Path) -> tuple[list[int], dict[str, np.ndarray]]:
     return updates, {s: np.array([float(r[f"gain_vs_ed_pct:{s}"]) for r in rows]) for s in sets}
 
 
-def seed_directories(run: Path) -> list[Path]:
-    """``run``'s ``seed_<s>/`` directories by seed (other names beside them are not seeds)."""
-    seeds = [d for d in run.glob("seed_*") if d.is_dir() and d.name.removeprefix("seed_").isdigit()]
-    return sorted(seeds, key=lambda d: int(d.name.removeprefix("seed_")))
-
-
 def rule_sets(meta: dict, sets: list[str]) -> dict[str, list[str]]:
     """The validation sets each rule averages, for the rules this run can apply."""
     held_out = meta["validation"].get("scenarios", [])
@@ -128,7 +122,7 @@ def main() -> None:
     start = time.perf_counter()
     if not args.run.is_dir():
         p.error(f"--run {args.run} is not a directory")
-    seed_dirs = seed_directories(args.run)
+    seed_dirs = checkpoint.seed_runs(args.run)
     if len(seed_dirs) < 2:
         p.error(f"{args.run} holds no run of several seeds (seed_<s>/): train with --seeds K >= 2")
     if unfinished := [d for d in seed_dirs if not (d / "summary.json").is_file()]:
@@ -137,7 +131,7 @@ def main() -> None:
     if args.target in summary["cities"] or args.target in summary["config"]["validation"].get("scenarios", []):
         p.error(f"--target {args.target} was trained or validated on: pick a city the run never saw")
     if args.target_run is not None:  # before the evaluations, not after them
-        target_seeds = seed_directories(args.target_run) if args.target_run.is_dir() else []
+        target_seeds = checkpoint.seed_runs(args.target_run)
         if not target_seeds or any(not (d / "summary.json").is_file() for d in target_seeds):
             p.error(f"--target-run {args.target_run} holds no finished run of seeds (seed_<s>/summary.json)")
         trained_on = json.loads((target_seeds[0] / "summary.json").read_text()).get("cities")

@@ -82,8 +82,8 @@ def seed_runs(path: str | Path) -> list[Path]:
     path = Path(path)
     if not path.is_dir() or (path / BEST).exists():
         return []
-    runs = [p for p in path.glob("seed_*") if p.is_dir() and p.name[len("seed_"):].isdigit()]
-    return sorted(runs, key=lambda p: int(p.name[len("seed_"):]))
+    runs = [p for p in path.glob("seed_*") if p.is_dir() and p.name.removeprefix("seed_").isdigit()]
+    return sorted(runs, key=lambda p: int(p.name.removeprefix("seed_")))
 
 
 def resolve(path: str | Path, name: str = BEST) -> Path:
@@ -93,10 +93,10 @@ def resolve(path: str | Path, name: str = BEST) -> Path:
     """
     path = Path(path)
     if path.is_dir():
-        seeds = sorted(p.name for p in path.glob("seed_*") if p.is_dir())
+        seeds = seed_runs(path)
         if not (path / name).exists() and seeds:
-            raise FileNotFoundError(f"{path} holds the runs of several seeds ({', '.join(seeds)}): "
-                                    f"pick one, e.g. {path / seeds[0]}")
+            raise FileNotFoundError(f"{path} holds the runs of several seeds ({', '.join(p.name for p in seeds)}): "
+                                    f"pick one, e.g. {seeds[0]}")
         if not (path / name).is_file() and name == BEST and (path / LAST).is_file():
             raise FileNotFoundError(f"no checkpoint at {path / name}: the run stopped before its first validation; "
                                     f"its last policy is {path / LAST} (give that file to use it)")

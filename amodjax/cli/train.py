@@ -235,7 +235,7 @@ OBSERVATION_FIELDS = ("features", "demand_balance", "lookahead", "feature_scale"
 def init_checkpoints(init: Path, seeds: list[int]) -> list[Path]:
     """The checkpoint each training seed starts from: ``init`` (a file, or a run directory's best) for
     every seed, or, where ``init`` holds the runs of several seeds, seed ``s``'s own ``seed_<s>``."""
-    if init.is_dir() and not (init / checkpoint.BEST).exists() and any(init.glob("seed_*")):
+    if checkpoint.seed_runs(init):
         missing = [s for s in seeds if not (init / f"seed_{s}").is_dir()]
         if missing:
             raise ValueError(f"--init {init} holds no run of seed {missing[0]} (no seed_{missing[0]}/): "
